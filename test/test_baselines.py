@@ -3,7 +3,7 @@
 import time
 
 import numpy as np
-from overlapnet_ros.core.geometry import relative_pose, relative_yaw_deg, transform_points
+from overlapnet_ros.core.geometry.poses import relative_pose, relative_yaw_deg, transform_points
 from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.eval.baselines import BASELINES, get_baseline
 import pytest

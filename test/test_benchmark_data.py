@@ -8,9 +8,10 @@ Benchmarks of the data layer (opt-in: ``pytest -m benchmark -s``); they print nu
 import time
 
 import numpy as np
-from overlapnet_ros.core.ground_truth import GroundTruthConfig, make_pairs, sequence_pair_overlaps
-from overlapnet_ros.core.pointcloud import decode_pointcloud2
-from overlapnet_ros.core.projection import project
+from overlapnet_ros.core.images.ground_truth import (GroundTruthConfig, make_pairs,
+                                                     sequence_pair_overlaps)
+from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
+from overlapnet_ros.core.images.projection import project
 from overlapnet_ros.data.kitti import KittiSequence, read_calib_tr, read_poses
 from overlapnet_ros.data.rosbag import pointcloud2_message
 import pytest

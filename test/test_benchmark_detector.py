@@ -14,10 +14,11 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
-from overlapnet_ros.core.checkpoint import default_weights_path, load_checkpoint, save_checkpoint
-from overlapnet_ros.core.detector import DetectorConfig, LoopDetector
-from overlapnet_ros.core.model import OverlapNet
-from overlapnet_ros.core.pointcloud import decode_fields, encode_xyzi
+from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+from overlapnet_ros.core.images.pointcloud import decode_fields, encode_xyzi
+from overlapnet_ros.core.network.checkpoint import (default_weights_path, load_checkpoint,
+                                                    save_checkpoint)
+from overlapnet_ros.core.network.model import OverlapNet
 from overlapnet_ros.data.scan_files import read_scan
 from overlapnet_ros.ros.detector_messages import LatencyWindow
 from overlapnet_ros.ros.detector_node import Intake, SearchWorker

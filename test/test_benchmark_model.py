@@ -10,8 +10,8 @@ shared machine hardly disturb (time spent descheduled is not counted).
 import os
 import time
 
-from overlapnet_ros.core.inference import FastOverlapNet
-from overlapnet_ros.core.model import OverlapNet
+from overlapnet_ros.core.network.inference import FastOverlapNet
+from overlapnet_ros.core.network.model import OverlapNet
 import pytest
 import torch
 

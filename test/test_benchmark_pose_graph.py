@@ -9,8 +9,8 @@ message: ``add_odometry`` and, where one closes, ``add_loop`` (gate, update, res
 import time
 
 import numpy as np
-from overlapnet_ros.core.pose_graph import PoseGraph, PoseGraphConfig
-from overlapnet_ros.core.trajectory import ate_rmse
+from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
+from overlapnet_ros.core.mapping.trajectory import ate_rmse
 import pytest
 from test_pose_graph import drifted, DT, ODOMETRY_COV, record, square_route, true_loops
 

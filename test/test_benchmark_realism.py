@@ -9,7 +9,7 @@ table over forty scans and the ray-casting time per scan.
 import time
 
 import numpy as np
-from overlapnet_ros.core.projection import project
+from overlapnet_ros.core.images.projection import project
 from overlapnet_ros.data.scan_files import read_scan
 from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
 import pytest

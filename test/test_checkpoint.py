@@ -2,9 +2,10 @@
 
 import pickle
 
-from overlapnet_ros.core.checkpoint import (CHECKPOINT_VERSION, default_weights_path,
-                                            load_checkpoint, read_checkpoint, save_checkpoint)
-from overlapnet_ros.core.model import ModelConfig, OverlapNet
+from overlapnet_ros.core.network.checkpoint import (CHECKPOINT_VERSION, default_weights_path,
+                                                    load_checkpoint, read_checkpoint,
+                                                    save_checkpoint)
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
 import pytest
 import torch
 
@@ -41,7 +42,7 @@ def test_missing_file_names_the_file(tmp_path):
 
 
 def test_missing_default_model_says_how_to_get_one(tmp_path, monkeypatch):
-    from overlapnet_ros.core import checkpoint as module
+    from overlapnet_ros.core.network import checkpoint as module
     monkeypatch.setattr(module, 'default_weights_path', lambda: tmp_path / 'default.pt')
     with pytest.raises(FileNotFoundError, match='default.pt.*training'):
         load_checkpoint(tmp_path / 'default.pt')

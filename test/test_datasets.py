@@ -76,7 +76,7 @@ def test_rosbag_round_trip_is_bit_exact(kitti_dir, tmp_path, storage):
     from rclpy.serialization import deserialize_message
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import PointCloud2
-    from overlapnet_ros.core.pointcloud import decode_pointcloud2
+    from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
     source = KittiSequence(kitti_dir)
     bag = write_sequence_bag(source, tmp_path / 'bag', storage=storage, progress=False)
     copy = open_sequence(bag)

@@ -18,16 +18,15 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.checkpoint import default_weights_path, save_checkpoint
-from overlapnet_ros.core.feature_cache import FeatureCache
-from overlapnet_ros.core.geometry import relative_pose
-from overlapnet_ros.core.loop_record import LABEL, LoopClosure
-from overlapnet_ros.core.model import OverlapNet
-from overlapnet_ros.core.pointcloud import encode_xyzi
+from overlapnet_ros.core.detection.feature_cache import FeatureCache
+from overlapnet_ros.core.detection.loop_record import LABEL, LoopClosure
+from overlapnet_ros.core.geometry.poses import relative_pose
+from overlapnet_ros.core.images.pointcloud import encode_xyzi
+from overlapnet_ros.core.network.checkpoint import default_weights_path, save_checkpoint
+from overlapnet_ros.core.network.model import OverlapNet
 from overlapnet_ros.data.scan_files import read_scan
 from overlapnet_ros.ros.detector_messages import StampGaps
-from overlapnet_ros.ros.detector_node import (configs_from_parameters, parameter_table,
-                                              SearchWorker)
+from overlapnet_ros.ros.detector_node import configs_from_parameters, parameter_table, SearchWorker
 from overlapnet_ros.ros.messages import (matrix_to_pose, pose_to_matrix, seconds_to_stamp,
                                          stamp_to_seconds)
 import pytest
@@ -342,7 +341,7 @@ def test_loop_found_over_dds_is_a_true_loop(ros, tmp_path):
 
 def check_simulated_loop(ros, tmp_path, weights, *params):
     """Run the scenario of ``test_loop_found_over_dds_is_a_true_loop``: weights, params."""
-    from overlapnet_ros.core.ground_truth import overlap_and_yaw
+    from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
     from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
     seq = SimulatedSequence(SimulatorConfig(seed=0))
     first = list(range(30, 51))

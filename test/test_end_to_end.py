@@ -7,10 +7,10 @@ their own processes, ``overlapnet replay`` publishes the bag, and what comes out
 """
 
 import numpy as np
-from overlapnet_ros.core.checkpoint import default_weights_path
-from overlapnet_ros.core.geometry import pose_error, relative_pose
-from overlapnet_ros.core.ground_truth import overlap_and_yaw
-from overlapnet_ros.core.trajectory import read_tum
+from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
+from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
+from overlapnet_ros.core.mapping.trajectory import read_tum
+from overlapnet_ros.core.network.checkpoint import default_weights_path
 from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.data.rosbag import write_sequence_bag
 import pytest

@@ -1,8 +1,8 @@
 """Precision-recall, AUC, F1max and recall@N against hand-computed cases."""
 
 import numpy as np
-from overlapnet_ros.eval.metrics import (f1_max, first_hit_rank, pr_auc, pr_curve,
-                                         recall_at_n, summarise)
+from overlapnet_ros.eval.metrics import (f1_max, first_hit_rank, pr_auc, pr_curve, recall_at_n,
+                                         summarise)
 import pytest
 
 

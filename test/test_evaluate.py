@@ -25,8 +25,8 @@ PLOTS = ('pr_curves.png', 'recall_at_n.png', 'overlap_map.png', 'trajectories.pn
 def loop_kitti(tmp_path_factory):
     """Write a KITTI folder of a small simulated loop, a random checkpoint, a config YAML."""
     import torch
-    from overlapnet_ros.core.checkpoint import save_checkpoint
-    from overlapnet_ros.core.model import ModelConfig, OverlapNet
+    from overlapnet_ros.core.network.checkpoint import save_checkpoint
+    from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
     from overlapnet_ros.data.kitti import write_kitti_sequence
     from overlapnet_ros.data.lidar_sim import LidarConfig
     from overlapnet_ros.data.route import RouteConfig
@@ -78,7 +78,7 @@ def loop_report(loop_kitti, tmp_path_factory):
 
 
 def test_scoring_selector_thins_the_database_and_skips_non_queries():
-    from overlapnet_ros.core.feature_cache import FeatureCache
+    from overlapnet_ros.core.detection.feature_cache import FeatureCache
     from overlapnet_ros.eval.evaluate import ScoringSelector
     cache = FeatureCache((2, 3))
     for i in range(50):
@@ -95,7 +95,7 @@ def test_scoring_selector_thins_the_database_and_skips_non_queries():
 
 
 def test_drift_odometry_covariance_matches_its_errors():
-    from overlapnet_ros.core import lie
+    from overlapnet_ros.core.geometry import lie
     from overlapnet_ros.eval.evaluate import drift_odometry, DriftConfig
     # A 100-step drive with a turn; the final error, in the left (world) perturbation the
     # cumulative covariance describes, must be chi-square with 6 dof: mean 6.
@@ -193,7 +193,7 @@ def test_icp_and_pose_graph(loop_report):
 
 
 def test_ground_truth_pairs_match_a_direct_computation(loop_report, loop_kitti):
-    from overlapnet_ros.core.ground_truth import overlap_and_yaw
+    from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
     from overlapnet_ros.data.kitti import KittiSequence
     out, _ = loop_report
     details = np.load(out / 'details.npz')
@@ -208,7 +208,7 @@ def test_ground_truth_pairs_match_a_direct_computation(loop_report, loop_kitti):
 
 
 def test_outputs_plots_report_and_config_round_trip(loop_report):
-    from overlapnet_ros.core.detector import DetectorConfig
+    from overlapnet_ros.core.detection.detector import DetectorConfig
     from overlapnet_ros.eval.evaluate import EvaluationConfig
     out, metrics = loop_report
     for name in PLOTS:

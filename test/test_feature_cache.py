@@ -3,8 +3,8 @@
 import time
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.feature_cache import FeatureCache, FeatureCacheConfig
+from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
+from overlapnet_ros.core.geometry import lie
 import pytest
 import torch
 

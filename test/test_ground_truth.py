@@ -1,9 +1,9 @@
 """Ground-truth overlap (eq. 3) and relative yaw on real KITTI scans."""
 
 import numpy as np
-from overlapnet_ros.core.geometry import relative_yaw_deg, wrap_deg
-from overlapnet_ros.core.ground_truth import (
-    GroundTruthConfig, make_pairs, overlap_and_yaw, sequence_pair_overlaps)
+from overlapnet_ros.core.geometry.poses import relative_yaw_deg, wrap_deg
+from overlapnet_ros.core.images.ground_truth import (GroundTruthConfig, make_pairs,
+                                                     overlap_and_yaw, sequence_pair_overlaps)
 from overlapnet_ros.data.kitti import KittiSequence
 import pytest
 from scipy.spatial.transform import Rotation

@@ -4,12 +4,12 @@ import json
 
 import numpy as np
 from overlapnet_ros.cli import main as cli_main
-from overlapnet_ros.core.checkpoint import default_weights_path, save_checkpoint
-from overlapnet_ros.core.geometry import wrap_deg
-from overlapnet_ros.core.inference import FastOverlapNet
-from overlapnet_ros.core.model import delta_layer, ModelConfig, OverlapNet
-from overlapnet_ros.core.model_input import scan_input
-from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
+from overlapnet_ros.core.geometry.poses import wrap_deg
+from overlapnet_ros.core.images.channels import scan_input
+from overlapnet_ros.core.network.checkpoint import default_weights_path, save_checkpoint
+from overlapnet_ros.core.network.inference import FastOverlapNet
+from overlapnet_ros.core.network.model import delta_layer, ModelConfig, OverlapNet
+from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
 from overlapnet_ros.data.scan_files import read_scan
 import pytest
 import torch
@@ -167,7 +167,7 @@ def test_shipped_model_matches_a_real_scan_with_itself(kitti_dir):
     the training augmentation) it still overlaps highly and the yaw follows within 4 deg
     (the legs shift features by one bin per 2 columns, not 2.5: see MODEL_CARD.md).
     """
-    from overlapnet_ros.core.checkpoint import load_checkpoint
+    from overlapnet_ros.core.network.checkpoint import load_checkpoint
     fast = FastOverlapNet(load_checkpoint(default_weights_path()))
     for i in (0, 5, 9):
         image = scan_input(read_scan(kitti_dir / 'velodyne' / f'{i:06d}.bin'), ModelConfig())

@@ -4,10 +4,10 @@ import h5py
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from overlapnet_ros.cli import main as cli_main
-from overlapnet_ros.core.checkpoint import load_checkpoint
-from overlapnet_ros.core.keras_weights import convert_keras
-from overlapnet_ros.core.model import LEG_LAYERS, ModelConfig
-from overlapnet_ros.core.model_input import scan_input
+from overlapnet_ros.core.images.channels import scan_input
+from overlapnet_ros.core.network.checkpoint import load_checkpoint
+from overlapnet_ros.core.network.keras_weights import convert_keras
+from overlapnet_ros.core.network.model import LEG_LAYERS, ModelConfig
 from overlapnet_ros.data.scan_files import read_scan
 import pytest
 import torch

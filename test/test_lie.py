@@ -2,7 +2,7 @@
 
 import gtsam
 import numpy as np
-from overlapnet_ros.core import lie
+from overlapnet_ros.core.geometry import lie
 import pytest
 
 
@@ -73,7 +73,7 @@ def test_covariance_frames_agree_with_first_order_sampling():
 
 
 def test_ros_to_body_matches_the_pose_graph_gtsam_conversion():
-    from overlapnet_ros.core.pose_graph import ros_to_tangent_covariance
+    from overlapnet_ros.core.mapping.pose_graph import ros_to_tangent_covariance
     rng = np.random.default_rng(3)
     pose = lie.exp(_random_twists(rng, 1))[0]
     a = rng.normal(size=(6, 6))

@@ -1,7 +1,8 @@
 """The 48-value ``/loop_closures`` record: layout, round trip and rejection of bad input."""
 
 import numpy as np
-from overlapnet_ros.core.loop_record import FIELD_NAMES, LABEL, LoopClosure, RECORD_LENGTH
+from overlapnet_ros.core.detection.loop_record import (FIELD_NAMES, LABEL, LoopClosure,
+                                                       RECORD_LENGTH)
 import pytest
 from scipy.spatial.transform import Rotation
 

@@ -1,13 +1,13 @@
 """The OverlapNet modules: Table I shapes, parameter count, heads, yaw convention, input."""
 
 import numpy as np
-from overlapnet_ros.core.geometry import relative_yaw_deg, wrap_deg
-from overlapnet_ros.core.model import (CorrelationHead, delta_layer, DeltaHead, Leg,
-                                       ModelConfig, OverlapNet)
-from overlapnet_ros.core.model_input import (pixel_owner, scan_input, semantic_image,
-                                             SemanticPCA)
-from overlapnet_ros.core.projection import project, ProjectionConfig
-from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
+from overlapnet_ros.core.geometry.poses import relative_yaw_deg, wrap_deg
+from overlapnet_ros.core.images.channels import (pixel_owner, scan_input, semantic_image,
+                                                 SemanticPCA)
+from overlapnet_ros.core.images.projection import project, ProjectionConfig
+from overlapnet_ros.core.network.model import (CorrelationHead, delta_layer, DeltaHead, Leg,
+                                               ModelConfig, OverlapNet)
+from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
 import pytest
 import torch
 

@@ -1,12 +1,13 @@
 """Odometry with covariance: eq. 13 against Monte Carlo, the chain, KISS-ICP, the topic source."""
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.covariance import (chain_increment, covariance_ros, mahalanobis,
-                                            relative_covariance)
-from overlapnet_ros.core.odometry import (get_odometry, KissOdometry, NoOdometry,
-                                          OdometryConfig, TopicOdometryConfig)
-from overlapnet_ros.core.odometry_topic import TopicOdometry
+from overlapnet_ros.core.detection.odometry import (get_odometry, NoOdometry, OdometryConfig,
+                                                    TopicOdometryConfig)
+from overlapnet_ros.core.detection.odometry.kiss import KissOdometry
+from overlapnet_ros.core.detection.odometry.topic import TopicOdometry
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.covariance import (chain_increment, covariance_ros, mahalanobis,
+                                                     relative_covariance)
 from overlapnet_ros.data.kitti import KittiSequence
 import pytest
 from scipy.spatial.transform import Rotation

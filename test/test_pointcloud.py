@@ -3,8 +3,8 @@
 from hypothesis import given, settings, strategies as st
 import hypothesis.extra.numpy as hnp
 import numpy as np
-from overlapnet_ros.core.pointcloud import (
-    DATATYPES, decode_fields, decode_pointcloud2, encode_xyzi, Field)
+from overlapnet_ros.core.images.pointcloud import (DATATYPES, decode_fields, decode_pointcloud2,
+                                                   encode_xyzi, Field)
 import pytest
 
 CODES = {v: k for k, v in DATATYPES.items()}

@@ -8,11 +8,11 @@ same place on lap 1, every 5 m, with 5 cm / 0.3 deg noise.
 
 import gtsam
 import numpy as np
-from overlapnet_ros.core.loop_record import LoopClosure
-from overlapnet_ros.core.pose_graph import (adjoint, PoseGraph, PoseGraphConfig,
-                                            ros_to_tangent_covariance,
-                                            tangent_to_ros_covariance)
-from overlapnet_ros.core.trajectory import ate_rmse
+from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.mapping.pose_graph import (adjoint, PoseGraph, PoseGraphConfig,
+                                                    ros_to_tangent_covariance,
+                                                    tangent_to_ros_covariance)
+from overlapnet_ros.core.mapping.trajectory import ate_rmse
 from pydantic import ValidationError
 import pytest
 from scipy.spatial.transform import Rotation

@@ -19,12 +19,12 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 import gtsam
 from nav_msgs.msg import Odometry, Path as PathMsg
 import numpy as np
-from overlapnet_ros.core.loop_record import LoopClosure
-from overlapnet_ros.core.pose_graph import adjoint, PoseGraphConfig, tangent_to_ros_covariance
-from overlapnet_ros.core.trajectory import ate_rmse, read_kitti, read_tum
-from overlapnet_ros.ros.messages import (loop_closure_to_message, matrix_to_pose,
-                                         path_to_arrays, pose_to_matrix, seconds_to_stamp,
-                                         stamp_to_seconds)
+from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.mapping.pose_graph import (adjoint, PoseGraphConfig,
+                                                    tangent_to_ros_covariance)
+from overlapnet_ros.core.mapping.trajectory import ate_rmse, read_kitti, read_tum
+from overlapnet_ros.ros.messages import (loop_closure_to_message, matrix_to_pose, path_to_arrays,
+                                         pose_to_matrix, seconds_to_stamp, stamp_to_seconds)
 from overlapnet_ros.ros.pose_graph_node import NodeConfig
 import pytest
 import rclpy

@@ -1,7 +1,7 @@
 """Range, normal and intensity images against the authors' golden preprocessing output."""
 
 import numpy as np
-from overlapnet_ros.core.projection import project, ProjectionConfig
+from overlapnet_ros.core.images.projection import project, ProjectionConfig
 from pydantic import ValidationError
 import pytest
 

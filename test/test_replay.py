@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 from overlapnet_ros.cli import main
-from overlapnet_ros.core.playback import Pacer
-from overlapnet_ros.core.pointcloud import decode_pointcloud2
+from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
 from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.data.mcap_stream import iter_mcap_messages, iter_replay_messages
+from overlapnet_ros.data.playback import Pacer
 from overlapnet_ros.data.rosbag import (iter_bag_messages, pose_of_odometry, TYPESTORE,
                                         write_sequence_bag)
 import pytest

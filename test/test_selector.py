@@ -1,11 +1,11 @@
 """Candidate selection: recency window, Mahalanobis gate, ranking."""
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.covariance import chain_increment
-from overlapnet_ros.core.feature_cache import FeatureCache
-from overlapnet_ros.core.selector import (CandidateSelector, gate_candidates, rank_candidates,
-                                          select_best, SelectorConfig)
+from overlapnet_ros.core.detection.feature_cache import FeatureCache
+from overlapnet_ros.core.detection.selector import (CandidateSelector, gate_candidates,
+                                                    rank_candidates, select_best, SelectorConfig)
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.covariance import chain_increment
 import pytest
 import torch
 
@@ -153,8 +153,8 @@ def test_selector_reads_a_feature_cache():
 
 def test_position_gate_covariance_matches_sampling():
     """The 3-dof form: the candidate's position in the query frame under T_ji exp(eps)."""
-    from overlapnet_ros.core.covariance import relative_covariance
-    from overlapnet_ros.core.selector import _distances
+    from overlapnet_ros.core.geometry.covariance import relative_covariance
+    from overlapnet_ros.core.detection.selector import _distances
     rng = np.random.default_rng(4)
     poses, cums = _loop_trajectory(100)
     i, j = 99, 40

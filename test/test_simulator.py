@@ -3,8 +3,8 @@
 import pickle
 
 import numpy as np
-from overlapnet_ros.core.geometry import relative_pose, wrap_deg, yaw_deg
-from overlapnet_ros.core.ground_truth import overlap_and_yaw
+from overlapnet_ros.core.geometry.poses import relative_pose, wrap_deg, yaw_deg
+from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
 from overlapnet_ros.data.lidar_sim import (beam_elevations_deg, LidarConfig, RaycastScene,
                                            SpinningLidar)
 from overlapnet_ros.data.route import RouteConfig

@@ -9,18 +9,18 @@ import sys
 
 import numpy as np
 from overlapnet_ros.cli import main
-from overlapnet_ros.core.checkpoint import load_checkpoint, read_checkpoint
-from overlapnet_ros.core.geometry import relative_yaw_deg
-from overlapnet_ros.core.model import ModelConfig, OverlapNet
-from overlapnet_ros.core.model_input import scan_input
-from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
+from overlapnet_ros.core.geometry.poses import relative_yaw_deg
+from overlapnet_ros.core.images.channels import scan_input
+from overlapnet_ros.core.network.checkpoint import load_checkpoint, read_checkpoint
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
+from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
 from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
 from overlapnet_ros.training.config import load_config, TrainConfig
-from overlapnet_ros.training.dataset import (AugmentConfig, PairDataset, PairSampler,
-                                             turn_sensor, turned_yaw_deg)
-from overlapnet_ros.training.losses import (combined_loss, LossConfig, overlap_loss,
-                                            yaw_loss, yaw_targets)
+from overlapnet_ros.training.dataset import (AugmentConfig, PairDataset, PairSampler, turn_sensor,
+                                             turned_yaw_deg)
+from overlapnet_ros.training.losses import (combined_loss, LossConfig, overlap_loss, yaw_loss,
+                                            yaw_targets)
 from overlapnet_ros.training.metrics import f1_max, pr_auc, validation_metrics
 from overlapnet_ros.training.pairs import PairSamplingConfig, prepare_sequence
 from overlapnet_ros.training.step import PairForward, train_step

@@ -3,7 +3,7 @@
 import json
 
 import numpy as np
-from overlapnet_ros.core.ground_truth import overlap_and_yaw
+from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
 from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.training.pairs import balance, PairSamplingConfig, prepare_sequence
 

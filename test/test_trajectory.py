@@ -1,8 +1,9 @@
 """Umeyama alignment, ATE, RPE and the KITTI / TUM trajectory files."""
 
 import numpy as np
-from overlapnet_ros.core.trajectory import (align, ate_rmse, read_kitti, read_tum, rpe, umeyama,
-                                            write_kitti, write_trajectory, write_tum)
+from overlapnet_ros.core.mapping.trajectory import (align, ate_rmse, read_kitti, read_tum, rpe,
+                                                    umeyama, write_kitti, write_trajectory,
+                                                    write_tum)
 import pytest
 from scipy.spatial.transform import Rotation
 

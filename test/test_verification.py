@@ -3,10 +3,11 @@
 import time
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.geometry import relative_pose, relative_yaw_deg, yaw_deg
-from overlapnet_ros.core.loop_record import LoopClosure
-from overlapnet_ros.core.verification import VerificationConfig, Verifier, verify, yaw_pose
+from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.detection.verification import (VerificationConfig, Verifier, verify,
+                                                        yaw_pose)
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.poses import relative_pose, relative_yaw_deg, yaw_deg
 from overlapnet_ros.data.kitti import KittiSequence
 import pytest
 

@@ -26,8 +26,8 @@ def run(args) -> int:
     """Convert, save and print a one-line summary."""
     channels = None if args.channels is None else tuple(
         name.strip() for name in args.channels.split(',') if name.strip())
-    from overlapnet_ros.core.checkpoint import save_checkpoint
-    from overlapnet_ros.core.keras_weights import convert_keras
+    from overlapnet_ros.core.network.checkpoint import save_checkpoint
+    from overlapnet_ros.core.network.keras_weights import convert_keras
     model = convert_keras(args.weights, channels)
     save_checkpoint(args.out, model, meta={'source': f'keras:{args.weights.name}'})
     count = sum(p.numel() for p in model.parameters())

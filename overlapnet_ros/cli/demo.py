@@ -37,7 +37,7 @@ class _Recorded:
 
 def _true_loop_queries(sequence, exclude_recent: int, radius_m: float) -> tuple:
     """Ground-truth overlaps of revisit candidates; the queries that have a true loop."""
-    from overlapnet_ros.core.ground_truth import sequence_pair_overlaps
+    from overlapnet_ros.core.images.ground_truth import sequence_pair_overlaps
     positions = sequence.poses[:, :3, 3]
     current, reference = np.tril_indices(len(sequence), k=-(exclude_recent + 1))
     near = np.linalg.norm(positions[current] - positions[reference], axis=1) <= radius_m
@@ -50,8 +50,8 @@ def _true_loop_queries(sequence, exclude_recent: int, radius_m: float) -> tuple:
 
 def _score_loops(loops, sequence, index_of) -> list:
     """Each published loop with its scan indices, GT overlap and pose error."""
-    from overlapnet_ros.core.geometry import pose_error, relative_pose
-    from overlapnet_ros.core.ground_truth import overlap_and_yaw
+    from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
+    from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
     rows = []
     for loop in loops:
         q, m = index_of(loop.t_query), index_of(loop.t_match)
@@ -68,7 +68,7 @@ def _score_loops(loops, sequence, index_of) -> list:
 
 def _trajectories(run, sequence, out: Path):
     """Odometry and pose-graph trajectories at the scans both cover, and their ATEs."""
-    from overlapnet_ros.core.trajectory import ate_rmse, read_tum
+    from overlapnet_ros.core.mapping.trajectory import ate_rmse, read_tum
     stamps = np.round(sequence.timestamps, 6)
     have = [i for i, s in enumerate(stamps) if s in run['odometry']]
     odometry = np.stack([run['odometry'][stamps[i]] for i in have]) if have else None
@@ -86,7 +86,7 @@ def _trajectories(run, sequence, out: Path):
 
 def run(args) -> int:
     """Simulate, replay into the nodes, score, report."""
-    from overlapnet_ros.core.checkpoint import default_weights_path
+    from overlapnet_ros.core.network.checkpoint import default_weights_path
     from overlapnet_ros.data.rosbag import write_sequence_bag
     from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
     from overlapnet_ros.ros.demo_run import run_nodes_on_bag

@@ -104,7 +104,7 @@ def load_configs(path):
 def build_configs(args):
     """Build the DetectorConfig and EvaluationConfig from --config, then the flags."""
     import pydantic
-    from overlapnet_ros.core.detector import DetectorConfig
+    from overlapnet_ros.core.detection.detector import DetectorConfig
     from overlapnet_ros.eval.evaluate import EvaluationConfig
     detector, evaluation = load_configs(args.config)
     if args.weights:

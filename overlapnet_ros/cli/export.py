@@ -7,7 +7,8 @@ from pathlib import Path
 def run(args) -> int:
     """Load, re-save with float16 weights, check the round trip, print a summary."""
     import torch
-    from overlapnet_ros.core.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+    from overlapnet_ros.core.network.checkpoint import (load_checkpoint, read_checkpoint,
+                                                        save_checkpoint)
     meta = dict(read_checkpoint(args.checkpoint).get('meta') or {})
     model = load_checkpoint(args.checkpoint)
     meta['source'] = str(args.checkpoint.name)

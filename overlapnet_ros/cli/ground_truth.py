@@ -10,9 +10,9 @@ from tqdm import tqdm
 
 def run(args) -> int:
     """Compute the pairs' ground truth and write pairs, overlap and yaw_deg to an npz."""
-    from overlapnet_ros.core.geometry import relative_yaw_deg
-    from overlapnet_ros.core.ground_truth import (
-        GroundTruthConfig, make_pairs, sequence_pair_overlaps)
+    from overlapnet_ros.core.geometry.poses import relative_yaw_deg
+    from overlapnet_ros.core.images.ground_truth import (GroundTruthConfig, make_pairs,
+                                                         sequence_pair_overlaps)
     from overlapnet_ros.data.datasets import open_sequence
     sequence = open_sequence(args.sequence, poses_file=args.poses)
     if sequence.poses is None:

@@ -32,10 +32,10 @@ def run(args) -> int:
     """Load the model, preprocess both scans, run both heads, print JSON."""
     # torch is imported here, not at module level, so `overlapnet --help` stays fast.
     import torch
-    from overlapnet_ros.core.checkpoint import default_weights_path, load_checkpoint
-    from overlapnet_ros.core.inference import FastOverlapNet
-    from overlapnet_ros.core.model_input import scan_input
-    from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg
+    from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
+    from overlapnet_ros.core.network.inference import FastOverlapNet
+    from overlapnet_ros.core.images.channels import scan_input
+    from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
     from overlapnet_ros.data.scan_files import read_scan
     if args.weights is None:
         args.weights = default_weights_path()

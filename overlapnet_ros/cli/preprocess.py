@@ -4,8 +4,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from overlapnet_ros.core.projection import ProjectionConfig
+from overlapnet_ros.core.images.projection import ProjectionConfig
 
 
 def add_projection_options(parser):
@@ -51,7 +50,7 @@ def save_preview(images, path: Path):
 
 def run(args) -> int:
     """Read the scan, project it, write the arrays and the preview."""
-    from overlapnet_ros.core.projection import project
+    from overlapnet_ros.core.images.projection import project
     from overlapnet_ros.data.scan_files import read_scan
     config = projection_config(args)
     points = read_scan(args.scan)

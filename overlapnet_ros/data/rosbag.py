@@ -9,7 +9,7 @@ x, y, z, intensity) and ground-truth poses on ``/ground_truth`` as
 from pathlib import Path
 
 import numpy as np
-from overlapnet_ros.core.pointcloud import decode_pointcloud2, encode_xyzi
+from overlapnet_ros.core.images.pointcloud import decode_pointcloud2, encode_xyzi
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from scipy.spatial.transform import Rotation

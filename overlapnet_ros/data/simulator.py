@@ -10,8 +10,8 @@ random access gives exactly what sequential reading gives, in any process.
 """
 
 import numpy as np
-from overlapnet_ros.data.lidar_sim import (LidarConfig, LidarScan, mount_transform,
-                                           RaycastScene, SpinningLidar)
+from overlapnet_ros.data.lidar_sim import (LidarConfig, LidarScan, mount_transform, RaycastScene,
+                                           SpinningLidar)
 from overlapnet_ros.data.route import build_route, RouteConfig
 from overlapnet_ros.data.town import (generate_town, POROUS_SURFACES, SURFACE_DROPOUT,
                                       SURFACE_NAMES, TownConfig)

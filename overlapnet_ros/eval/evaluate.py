@@ -1,8 +1,8 @@
 """
 The offline evaluation of loop-closure detection by the paper's protocol (Sec. IV).
 
-One pass of the detector pipeline (``core.detector.LoopDetector``, the object the node runs)
-over a sequence with ground-truth poses scores every query against every candidate (the
+One pass of the detector pipeline (``core.detection.detector.LoopDetector``, the object the
+node runs) over a sequence with ground-truth poses scores every query against every candidate (the
 scans older than ``exclude_recent``), so that the same head evaluations serve both:
 
 - (a) ``ours_no_prior``: no odometry prior, the best predicted overlap per query;
@@ -22,14 +22,15 @@ import time
 from typing import Literal, Optional
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.covariance import chain_increment
-from overlapnet_ros.core.geometry import relative_pose, relative_yaw_deg, wrap_deg
-from overlapnet_ros.core.ground_truth import GroundTruthConfig, sequence_pair_overlaps
-from overlapnet_ros.core.pose_graph import PoseGraphConfig
-from overlapnet_ros.core.selector import Gate, gate_candidates, rank_candidates, SelectorConfig
-from overlapnet_ros.eval.metrics import (first_hit_rank, icp_summary, RECALL_N,
-                                         runtime_summary, summarise, yaw_summary)
+from overlapnet_ros.core.detection.selector import (Gate, gate_candidates, rank_candidates,
+                                                    SelectorConfig)
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.covariance import chain_increment
+from overlapnet_ros.core.geometry.poses import relative_pose, relative_yaw_deg, wrap_deg
+from overlapnet_ros.core.images.ground_truth import GroundTruthConfig, sequence_pair_overlaps
+from overlapnet_ros.core.mapping.pose_graph import PoseGraphConfig
+from overlapnet_ros.eval.metrics import (first_hit_rank, icp_summary, RECALL_N, runtime_summary,
+                                         summarise, yaw_summary)
 from pydantic import BaseModel, ConfigDict, Field
 from tqdm import tqdm
 
@@ -424,7 +425,7 @@ def node_loops(scoring: ScoringPass, selector: SelectorConfig, verify_top: int,
     first ``verify_top`` verified until one is accepted. Returns [(query, candidate,
     LoopClosure)].
     """
-    from overlapnet_ros.core.loop_record import LoopClosure
+    from overlapnet_ros.core.detection.loop_record import LoopClosure
     loops = []
     for k in tqdm(range(len(scoring.queries)), desc='verify', unit='query',
                   disable=not progress):
@@ -447,7 +448,7 @@ def node_loops(scoring: ScoringPass, selector: SelectorConfig, verify_top: int,
 
 def optimise(scoring: ScoringPass, loops: list, stamps, config: PoseGraphConfig):
     """Feed odometry and loops (in stream order) to a PoseGraph; return it."""
-    from overlapnet_ros.core.pose_graph import PoseGraph
+    from overlapnet_ros.core.mapping.pose_graph import PoseGraph
     graph = PoseGraph(config)
     by_query = {}
     for q, _, loop in loops:
@@ -467,8 +468,8 @@ def detector_for_evaluation(detector_config, config: EvaluationConfig, queries, 
     'drift'; the projection takes the model's image size unless the config sets one; the
     selector is a ScoringSelector. Returns (detector, the DetectorConfig used).
     """
-    from overlapnet_ros.core.checkpoint import default_weights_path, load_checkpoint
-    from overlapnet_ros.core.detector import DetectorConfig, LoopDetector
+    from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
+    from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
     detector_config = detector_config or DetectorConfig()
     if model is None:
         model = load_checkpoint(detector_config.weights or default_weights_path())
@@ -506,7 +507,7 @@ def evaluate_sequence(sequence, detector_config=None, config: EvaluationConfig |
     ``timestamps``). With ``out_dir``, also writes metrics.json, config.yaml, details.npz,
     the plots and report.md there. The returned dict is what metrics.json holds.
     """
-    from overlapnet_ros.core.trajectory import ate_rmse
+    from overlapnet_ros.core.mapping.trajectory import ate_rmse
     from overlapnet_ros.eval.baselines import get_baseline
     from overlapnet_ros.eval.report import strict_json, write_outputs
     config = config or EvaluationConfig()

@@ -90,7 +90,7 @@ def plot_trajectories(path, gt: np.ndarray, odometry: np.ndarray, optimised: np.
     gt, odometry, optimised: (N, 4, 4); loops: (query, match) scan index pairs, drawn on the
     optimised path.
     """
-    from overlapnet_ros.core.trajectory import align
+    from overlapnet_ros.core.mapping.trajectory import align
     fig, axes = _figure(2, figsize=(12, 5.2), sharex=True, sharey=True)
     panels = [(axes[0], align(odometry, gt), 'odometry alone')]
     if len(optimised) == len(gt):

@@ -20,7 +20,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.loop_record import LoopClosure
+from overlapnet_ros.core.detection.loop_record import LoopClosure
 from overlapnet_ros.ros.messages import pose_to_matrix
 import rclpy
 from rclpy.executors import SingleThreadedExecutor

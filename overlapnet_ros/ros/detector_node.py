@@ -1,12 +1,13 @@
 """
 ROS 2 node ``detector``: PointCloud2 -> OverlapNet loop closures on ``/loop_closures``.
 
-A thin shell around ``overlapnet_ros.core.detector.LoopDetector``. The cloud callback does the
-intake (decode + range images + leg embedding) and hands the scan to a worker thread through
-a bounded queue (when full, the oldest waiting scan is dropped and counted, or the newest
-with ``drop_policy: drop_newest``); the worker runs the loop search in scan order and
-publishes. A malformed cloud is logged, counted and skipped. On SIGINT/SIGTERM the worker
-stops and, with ``persistence_dir``, the feature cache is written so that a restart resumes.
+A thin shell around ``overlapnet_ros.core.detection.detector.LoopDetector``. The cloud
+callback does the intake (decode + range images + leg embedding) and hands the scan to a
+worker thread through a bounded queue (when full, the oldest waiting scan is dropped and
+counted, or the newest with ``drop_policy: drop_newest``); the worker runs the loop search
+in scan order and publishes. A malformed cloud is logged, counted and skipped. On
+SIGINT/SIGTERM the worker stops and, with ``persistence_dir``, the feature cache is written
+so that a restart resumes.
 Run: ``ros2 run overlapnet_ros detector --ros-args --params-file config/detector.yaml`` (or
 ``python -m overlapnet_ros.ros.detector_node``). Parameters: see ``config/detector.yaml``.
 """
@@ -22,9 +23,9 @@ from typing import Literal
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.checkpoint import default_weights_path
-from overlapnet_ros.core.detector import DetectorConfig, EmbeddedScan, LoopDetector
-from overlapnet_ros.core.pointcloud import decode_pointcloud2
+from overlapnet_ros.core.detection.detector import DetectorConfig, EmbeddedScan, LoopDetector
+from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
+from overlapnet_ros.core.network.checkpoint import default_weights_path
 from overlapnet_ros.ros.detector_messages import (cloud_qos, LatencyWindow, lio_sam_message,
                                                   loop_marker, odometry_message, StampGaps)
 from overlapnet_ros.ros.messages import (diagnostic_status, loop_closure_to_message,

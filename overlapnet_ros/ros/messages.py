@@ -11,8 +11,8 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose, PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Path
 import numpy as np
-from overlapnet_ros.core.loop_record import (check_covariance, LABEL, LoopClosure,
-                                             quaternion_to_rotation, RECORD_LENGTH)
+from overlapnet_ros.core.detection.loop_record import (check_covariance, LABEL, LoopClosure,
+                                                       quaternion_to_rotation, RECORD_LENGTH)
 from scipy.spatial.transform import Rotation
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 

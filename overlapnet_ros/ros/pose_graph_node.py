@@ -1,7 +1,7 @@
 """
 ROS 2 node ``pose_graph``: odometry + ``/loop_closures`` -> GTSAM iSAM2 -> optimised path.
 
-Thin layer over ``overlapnet_ros.core.pose_graph``: it converts messages, calls the core,
+Thin layer over ``overlapnet_ros.core.mapping.pose_graph``: it converts messages, calls the core,
 publishes the path, the corrected pose and diagnostics, and writes the trajectory (KITTI and
 TUM) on ``~/save`` and at shutdown. Run: ``ros2 run overlapnet_ros pose_graph --ros-args
 --params-file config/pose_graph.yaml`` (or ``python -m overlapnet_ros.ros.pose_graph_node``).
@@ -14,8 +14,8 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
-from overlapnet_ros.core.pose_graph import PoseGraph, PoseGraphConfig
-from overlapnet_ros.core.trajectory import write_trajectory
+from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
+from overlapnet_ros.core.mapping.trajectory import write_trajectory
 from overlapnet_ros.ros.messages import (diagnostic_status, loop_closure_from_message,
                                          odometry_to_arrays, path_message,
                                          pose_with_covariance_message)

@@ -2,7 +2,7 @@
 Replay a rosbag2 over DDS with its recorded timing, like ``ros2 bag play``.
 
 One RELIABLE publisher per topic (the message class resolved from the bag's type string)
-sends the recorded CDR bytes as they are; ``overlapnet_ros.core.playback.Pacer`` spaces them
+sends the recorded CDR bytes as they are; ``overlapnet_ros.data.playback.Pacer`` spaces them
 by their bag timestamps divided by the rate and, with a clock, publishes
 ``rosgraph_msgs/Clock`` on ``/clock`` so that nodes can run with ``use_sim_time``.
 Run through ``overlapnet replay BAG`` (``overlapnet_ros.cli.replay``).
@@ -13,8 +13,8 @@ from pathlib import Path
 import time
 
 from builtin_interfaces.msg import Time
-from overlapnet_ros.core.playback import Pacer
 from overlapnet_ros.data.mcap_stream import bag_topics, iter_replay_messages
+from overlapnet_ros.data.playback import Pacer
 import rclpy
 from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy

@@ -13,7 +13,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from overlapnet_ros.core.projection import ProjectionConfig
+from overlapnet_ros.core.images.projection import ProjectionConfig
 from overlapnet_ros.training.dataset import is_prepared
 from overlapnet_ros.training.pairs import PairSamplingConfig, prepare_sequence
 

@@ -14,7 +14,7 @@ died (mean -> 0.005, constant overlap) within 100 steps of batch 8 on simulator 
 from pathlib import Path
 from typing import Literal
 
-from overlapnet_ros.core.model import ModelConfig
+from overlapnet_ros.core.network.model import ModelConfig
 from overlapnet_ros.training.dataset import AugmentConfig
 from overlapnet_ros.training.losses import LossConfig
 from overlapnet_ros.training.pairs import PairSamplingConfig

@@ -7,7 +7,7 @@ pair's current (left) and reference (right) inputs and its overlap / yaw labels.
 
 Yaw augmentation turns the reference sensor about its z axis by a multiple of
 ``roll_step_columns`` columns: a sensor turned by +theta sees the scene theta W / 360 columns
-to the right (``core.yaw_bins``), so its image is the stored one rolled right by that many
+to the right (``core.network.yaw_bins``), so its image is the stored one rolled right by that many
 columns with its normal vectors rotated by -theta (normals live in the sensor frame), and
 its label is ``wrap(yaw_deg + theta)``. Range, intensity and semantics do not change; the
 overlap label does not either (the same points, seen from the same place). With 900 columns
@@ -15,7 +15,7 @@ a step of 5 columns is 2 degrees, so labels move by whole yaw bins.
 
 Caveat, measured: the leg strides by 2 columns once, so turning an input by 2 columns
 (0.8 degrees) shifts its features, and the correlation peak, by exactly one bin, while the
-label moves by 0.8 bins (one bin per degree, ``core.yaw_bins``). The yaw head therefore
+label moves by 0.8 bins (one bin per degree, ``core.network.yaw_bins``). The yaw head therefore
 cannot fit large turns (its error grows as 0.25 x yaw); with ``max_roll_deg`` 180 the yaw
 loss stayed at ~2.35 over 100 steps on simulator pairs, with 10 it fell from 1.63 to 1.33,
 at the same validation AUC (0.91). Large rolls still teach the delta head rotation
@@ -26,8 +26,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-from overlapnet_ros.core.geometry import wrap_deg
-from overlapnet_ros.core.model_input import CHANNEL_WIDTHS, EMPTY
+from overlapnet_ros.core.geometry.poses import wrap_deg
+from overlapnet_ros.core.images.channels import CHANNEL_WIDTHS, EMPTY
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 from torch.utils.data import Dataset, DistributedSampler

@@ -30,8 +30,8 @@ Choices (the paper and the authors' code differ; this is what we train with):
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.geometry import wrap_deg
-from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
+from overlapnet_ros.core.geometry.poses import wrap_deg
+from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 from torch.nn import functional as F

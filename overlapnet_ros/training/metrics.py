@@ -6,7 +6,7 @@ predicted overlap is the score that is thresholded.
 """
 
 import numpy as np
-from overlapnet_ros.core.geometry import wrap_deg
+from overlapnet_ros.core.geometry.poses import wrap_deg
 
 
 def precision_recall(scores, labels):

@@ -13,10 +13,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from overlapnet_ros.core.geometry import relative_yaw_deg
-from overlapnet_ros.core.ground_truth import GroundTruthConfig, sequence_pair_overlaps
-from overlapnet_ros.core.model_input import stack_channels
-from overlapnet_ros.core.projection import project, ProjectionConfig
+from overlapnet_ros.core.geometry.poses import relative_yaw_deg
+from overlapnet_ros.core.images.channels import stack_channels
+from overlapnet_ros.core.images.ground_truth import GroundTruthConfig, sequence_pair_overlaps
+from overlapnet_ros.core.images.projection import project, ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
 from tqdm import tqdm
 

@@ -7,7 +7,7 @@ float32, because its logits are raw dot products of 128 x 360 features whose bfl
 rounding (3 significant digits) would blur the yaw peak.
 """
 
-from overlapnet_ros.core.model import OverlapNet
+from overlapnet_ros.core.network.model import OverlapNet
 from overlapnet_ros.training.losses import combined_loss, LossConfig
 import torch
 from torch import nn

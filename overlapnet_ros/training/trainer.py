@@ -2,7 +2,7 @@
 The training loop: data, model, Adam, epochs, validation, checkpoints, resume, time budget.
 
 A run folder holds ``config.yaml`` (the config used), ``last.pt`` / ``best.pt`` (checkpoints
-``{state_dict, config, version, meta}`` from ``core.checkpoint.save_checkpoint``),
+``{state_dict, config, version, meta}`` from ``core.network.checkpoint.save_checkpoint``),
 ``train_state.pt`` (optimiser, schedule and position, for ``resume``), ``metrics.jsonl`` (one
 JSON record per validation) and ``cache/`` (prepared pairs unless ``data.cache_dir`` is set).
 Under torchrun every process trains on its shard of the pairs and only rank 0 writes.
@@ -14,9 +14,9 @@ import math
 from pathlib import Path
 import time
 
-from overlapnet_ros.core.checkpoint import read_checkpoint, save_checkpoint
-from overlapnet_ros.core.model import ModelConfig, OverlapNet
-from overlapnet_ros.core.projection import ProjectionConfig
+from overlapnet_ros.core.images.projection import ProjectionConfig
+from overlapnet_ros.core.network.checkpoint import read_checkpoint, save_checkpoint
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
 from overlapnet_ros.training import distributed
 from overlapnet_ros.training.cache import prepare_all, SIM_PREFIX, simulator_spec
 from overlapnet_ros.training.config import TrainConfig, write_config

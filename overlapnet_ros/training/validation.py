@@ -2,13 +2,13 @@
 Predict overlap and yaw of validation pairs and score them (``metrics.validation_metrics``).
 
 Each scan is run through the leg once; the heads then match each current scan against all
-its reference scans in one call. On CPU this uses ``core.inference.FastOverlapNet`` (the
+its reference scans in one call. On CPU this uses ``core.network.inference.FastOverlapNet`` (the
 same function as the model, several times faster); on CUDA the model's own blocked heads.
 """
 
 import numpy as np
-from overlapnet_ros.core.inference import FastOverlapNet
-from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg
+from overlapnet_ros.core.network.inference import FastOverlapNet
+from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
 from overlapnet_ros.training.metrics import validation_metrics
 import torch
 

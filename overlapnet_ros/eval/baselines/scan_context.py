@@ -9,7 +9,7 @@ minimised over all circular column shifts; as in the authors' release, only colu
 are non-empty in both enter the mean. The best shift gives the relative yaw.
 
 Yaw convention: ``distance(desc_current, desc_reference)`` returns the yaw of the reference
-sensor seen from the current one, ``overlapnet_ros.core.geometry.relative_yaw_deg(
+sensor seen from the current one, ``overlapnet_ros.core.geometry.poses.relative_yaw_deg(
 pose_current, pose_reference)``, positive when the reference is turned counter-clockwise.
 A point at azimuth a in the current scan is at a - yaw in the reference scan, so the current
 descriptor matches the reference one rolled by ``yaw / sector width`` columns.
@@ -18,7 +18,7 @@ descriptor matches the reference one rolled by ``yaw / sector width`` columns.
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.geometry import wrap_deg
+from overlapnet_ros.core.geometry.poses import wrap_deg
 from overlapnet_ros.eval.baselines.base import Baseline, xyz_of
 from pydantic import BaseModel, ConfigDict, Field
 

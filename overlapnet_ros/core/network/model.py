@@ -14,7 +14,7 @@ initialisation; the paper's one-bin-per-degree reading of the correlation head i
 yaw labels train it to, not a structural property.
 """
 
-from overlapnet_ros.core.model_input import ChannelName, input_channel_count, SemanticPCA
+from overlapnet_ros.core.images.channels import ChannelName, input_channel_count, SemanticPCA
 from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 import torch
 from torch import nn

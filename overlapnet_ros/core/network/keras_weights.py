@@ -12,8 +12,8 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from overlapnet_ros.core.checkpoint import check_state_dict
-from overlapnet_ros.core.model import LEG_LAYERS, ModelConfig, OverlapNet
+from overlapnet_ros.core.network.checkpoint import check_state_dict
+from overlapnet_ros.core.network.model import LEG_LAYERS, ModelConfig, OverlapNet
 import torch
 
 # Keras layer name -> our module

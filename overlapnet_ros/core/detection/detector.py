@@ -19,12 +19,12 @@ import time
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.feature_cache import FeatureCache, FeatureCacheConfig
-from overlapnet_ros.core.loop_record import LoopClosure
-from overlapnet_ros.core.odometry import get_odometry, OdometryConfig, OdometryEstimate
-from overlapnet_ros.core.projection import ProjectionConfig
-from overlapnet_ros.core.selector import CandidateSelector, SelectorConfig
-from overlapnet_ros.core.verification import Verification, VerificationConfig, Verifier
+from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
+from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig, OdometryEstimate
+from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
+from overlapnet_ros.core.detection.verification import Verification, VerificationConfig, Verifier
+from overlapnet_ros.core.images.projection import ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 
@@ -97,7 +97,7 @@ class _Heads:
         self.device = device
         self.model = model.to(device)
         if device == 'cpu':
-            from overlapnet_ros.core.inference import FastOverlapNet
+            from overlapnet_ros.core.network.inference import FastOverlapNet
             self.fast = FastOverlapNet(model)
 
     @torch.no_grad()
@@ -110,7 +110,7 @@ class _Heads:
     def match(self, query: torch.Tensor, candidates: torch.Tensor):
         if self.device == 'cpu':
             return self.fast.overlap_and_yaw(query.float(), candidates.float())
-        from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg
+        from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
         left = query.float().to(self.device)[None]
         right = candidates.float().to(self.device)
         overlap, logits = self.model.heads(left.expand(len(right), -1, -1), right,
@@ -123,7 +123,7 @@ class LoopDetector:
     """The pipeline with its state: odometry, feature cache, stored scans for ICP, counters."""
 
     def __init__(self, config: DetectorConfig | None = None, model=None):
-        from overlapnet_ros.core.checkpoint import default_weights_path, load_checkpoint
+        from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
         self.config = config or DetectorConfig()
         c = self.config
         if c.threads:
@@ -162,7 +162,7 @@ class LoopDetector:
 
         point_times: (N,) per-point times in [0, 1], used by the odometry when it deskews.
         """
-        from overlapnet_ros.core.model_input import scan_input
+        from overlapnet_ros.core.images.channels import scan_input
         start = time.perf_counter()
         image = scan_input(points, self.model_config, projection=self.config.projection)
         feature = self.heads.embed(image)

@@ -13,10 +13,8 @@ from dataclasses import dataclass, field
 import time
 
 import numpy as np
-from overlapnet_ros.core.covariance import covariance_ros
+from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-Sigmas6 = tuple[float, float, float, float, float, float]
 
 
 class VerificationConfig(BaseModel):

@@ -21,13 +21,13 @@ from typing import Literal, Optional
 
 import gtsam
 import numpy as np
-from overlapnet_ros.core.loop_record import check_covariance, check_pose, LoopClosure
+from overlapnet_ros.core.detection.loop_record import check_covariance, check_pose, LoopClosure
+from overlapnet_ros.core.geometry.covariance import Sigmas6
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.special import gammaincinv
 
 # Indices of GTSAM's (rx, ry, rz, tx, ty, tz) in ROS's (x, y, z, roll, pitch, yaw).
 _ROS_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
-Sigmas6 = tuple[float, float, float, float, float, float]
 
 
 class PoseGraphConfig(BaseModel):

@@ -21,9 +21,11 @@ all j at once. P_i - P_j is a sum of PSD terms, so it stays PSD up to rounding.
 """
 
 import numpy as np
-from overlapnet_ros.core import lie
+from overlapnet_ros.core.geometry import lie
 
 M_DOF = 6
+# Six standard deviations in ROS order x, y, z (m), roll, pitch, yaw (rad).
+Sigmas6 = tuple[float, float, float, float, float, float]
 
 
 def geman_mcclure(residual_sq: np.ndarray, kernel: float):

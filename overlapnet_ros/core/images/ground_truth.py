@@ -11,8 +11,8 @@ counts (``normalization='min'``).
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.geometry import relative_pose, relative_yaw_deg, transform_points
-from overlapnet_ros.core.projection import _pixels, ProjectionConfig
+from overlapnet_ros.core.geometry.poses import relative_pose, relative_yaw_deg, transform_points
+from overlapnet_ros.core.images.projection import _pixels, ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
 
 

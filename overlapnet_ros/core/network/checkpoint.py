@@ -9,7 +9,7 @@ every failure is a ``ValueError`` (or ``FileNotFoundError``) naming the file and
 from importlib import resources
 from pathlib import Path
 
-from overlapnet_ros.core.model import ModelConfig, OverlapNet
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
 import pydantic
 import torch
 

@@ -11,9 +11,10 @@ publish none) falls back to the drift model for that step.
 from dataclasses import dataclass
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.covariance import chain_increment
-from overlapnet_ros.core.odometry import OdometryConfig, OdometryEstimate
+from overlapnet_ros.core.detection.odometry.config import OdometryConfig
+from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.covariance import chain_increment
 
 
 @dataclass

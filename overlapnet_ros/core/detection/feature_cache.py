@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.geometry import rotation_angle_deg
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.poses import rotation_angle_deg
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 

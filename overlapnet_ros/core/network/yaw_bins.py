@@ -14,8 +14,7 @@ right: the reference range image is the current one rolled right by theta.
 """
 
 import numpy as np
-
-from overlapnet_ros.core.geometry import wrap_deg
+from overlapnet_ros.core.geometry.poses import wrap_deg
 
 YAW_BINS = 360  # leg output width of the published network: one bin per degree
 

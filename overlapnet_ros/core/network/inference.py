@@ -10,8 +10,8 @@ re-stacked from a cache, the caller passes them as one (K, 128, W') tensor.
 """
 
 import numpy as np
-from overlapnet_ros.core.model import DELTA_BLOCK, OverlapNet
-from overlapnet_ros.core.yaw_bins import yaw_bin_to_deg
+from overlapnet_ros.core.network.model import DELTA_BLOCK, OverlapNet
+from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
 import torch
 from torch.nn import functional as F
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from typing import Literal, Optional
 
 import numpy as np
-from overlapnet_ros.core import lie
-from overlapnet_ros.core.covariance import mahalanobis, relative_covariance
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.covariance import mahalanobis, relative_covariance
 from pydantic import BaseModel, ConfigDict, Field
 
 

@@ -11,8 +11,8 @@ default channel order is range, normal, semantic, intensity).
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.projection import (pixel_coordinates, project, ProjectionConfig,
-                                            RangeImages)
+from overlapnet_ros.core.images.projection import (pixel_coordinates, project, ProjectionConfig,
+                                                   RangeImages)
 from pydantic import BaseModel, ConfigDict, model_validator
 
 ChannelName = Literal['range', 'normal', 'intensity', 'semantic']

@@ -1,0 +1,5 @@
+"""
+Detection: the online loop-closure pipeline that the ``detector`` node runs, ROS-free.
+
+Odometry with covariance, feature cache, Mahalanobis gate, yaw-seeded ICP, the loop record.
+"""

@@ -1,0 +1,26 @@
+"""
+Odometry with covariance for the loop-closure gate (paper eq. 13-15).
+
+Sources: KISS-ICP on the scans (``internal``, kiss.py), a SLAM stack's ``nav_msgs/Odometry``
+stream matched to scans by stamp (``topic``, topic.py), or none (place recognition). Every
+source has ``update(points, stamp, point_times) -> OdometryEstimate | None``.
+"""
+
+from overlapnet_ros.core.detection.odometry.config import (InternalOdometryConfig, OdometryConfig,
+                                                           TopicOdometryConfig)
+from overlapnet_ros.core.detection.odometry.estimate import NoOdometry, OdometryEstimate
+
+__all__ = ['get_odometry', 'InternalOdometryConfig', 'NoOdometry', 'OdometryConfig',
+           'OdometryEstimate', 'TopicOdometryConfig']
+
+
+def get_odometry(config: OdometryConfig | None = None):
+    """Build the source named by ``config.source``: KissOdometry, TopicOdometry or NoOdometry."""
+    config = config or OdometryConfig()
+    if config.source == 'internal':
+        from overlapnet_ros.core.detection.odometry.kiss import KissOdometry
+        return KissOdometry(config)
+    if config.source == 'topic':
+        from overlapnet_ros.core.detection.odometry.topic import TopicOdometry
+        return TopicOdometry(config)
+    return NoOdometry()

@@ -1,0 +1,66 @@
+"""
+Settings of the odometry sources: KISS-ICP (internal), a nav_msgs/Odometry topic, or none.
+
+``min_increment_sigmas`` floors every increment covariance, whatever the source.
+"""
+
+from typing import Literal, Optional
+
+from overlapnet_ros.core.geometry.covariance import Sigmas6
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class InternalOdometryConfig(BaseModel):
+    """KISS-ICP settings (its own names in brackets)."""
+
+    model_config = ConfigDict(extra='forbid')
+
+    max_range_m: float = Field(100.0, gt=0, description='points beyond are dropped (max_range)')
+    min_range_m: float = Field(0.0, ge=0, description='points closer are dropped (min_range)')
+    voxel_size_m: Optional[float] = Field(
+        None, gt=0, description='map voxel (voxel_size); None: max_range_m / 100')
+    max_points_per_voxel: int = Field(20, gt=0)
+    deskew: bool = Field(False, description='needs per-point times (0-1) passed to update()')
+    max_iterations: int = Field(500, gt=0)
+    convergence_criterion: float = Field(1e-4, gt=0)
+    max_threads: int = Field(0, ge=0, description='0: all cores')
+    initial_threshold_m: float = Field(2.0, gt=0)
+    min_motion_m: float = Field(0.1, ge=0)
+
+
+class TopicOdometryConfig(BaseModel):
+    """Matching a nav_msgs/Odometry stream to scans, and reading its covariance."""
+
+    model_config = ConfigDict(extra='forbid')
+
+    stamp_tolerance_s: float = Field(
+        0.05, gt=0, description='max |scan stamp - odometry stamp| for the nearest message')
+    interpolate: bool = Field(
+        True, description='between two messages at most 2 x tolerance apart, interpolate')
+    covariance: Literal['accumulated', 'increment', 'drift'] = Field(
+        'accumulated', description='accumulated: the message covariance is the pose '
+        'covariance (nav_msgs semantics); increment: it is the step since the previous '
+        'message, in the sensor frame; drift: ignore it and use the drift model')
+    drift_translation: float = Field(
+        0.02, ge=0, description='drift model: translation sigma per metre travelled')
+    drift_rotation_rad_per_m: float = Field(
+        2e-4, ge=0, description='drift model: rotation sigma per metre travelled')
+    max_messages: int = Field(10000, gt=1, description='odometry messages kept for matching')
+
+
+class OdometryConfig(BaseModel):
+    """Which odometry feeds the gate, and how increment covariances are shaped."""
+
+    model_config = ConfigDict(extra='forbid')
+
+    source: Literal['internal', 'topic', 'none'] = Field(
+        'internal', description='internal: KISS-ICP on the scans; topic: nav_msgs/Odometry; '
+        'none: no poses, no gate (place recognition)')
+    internal: InternalOdometryConfig = InternalOdometryConfig()
+    topic: TopicOdometryConfig = TopicOdometryConfig()
+    covariance_scale: float = Field(
+        1.0, gt=0, description='multiplies eq. 13 increment covariances (they ignore '
+        'systematic errors, so they are optimistic)')
+    min_increment_sigmas: Sigmas6 = Field(
+        (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4),
+        description='floor added to every increment, body frame, x y z roll pitch yaw (m, rad)')

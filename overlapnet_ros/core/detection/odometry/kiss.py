@@ -1,0 +1,92 @@
+"""The ``internal`` odometry source: KISS-ICP on the scans, eq. 13 increment covariances."""
+
+import numpy as np
+from overlapnet_ros.core.detection.odometry.config import OdometryConfig
+from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.covariance import chain_increment, covariance_ros
+
+
+class KissOdometry:
+    """
+    KISS-ICP odometry that also estimates each increment's covariance (eq. 13).
+
+    The registration loop is KISS-ICP's own (deskew, double voxelisation, adaptive
+    threshold, point-to-point ICP with a Geman-McClure kernel against the local voxel map);
+    after ICP, the registered points are matched to the map as it was during ICP (a k-d tree
+    of its points, ~15 ms for 100 k points) to get the final correspondences.
+    """
+
+    def __init__(self, config: OdometryConfig | None = None):
+        from kiss_icp.config import load_config
+        from kiss_icp.mapping import get_voxel_hash_map
+        from kiss_icp.preprocess import get_preprocessor
+        from kiss_icp.registration import get_registration
+        from kiss_icp.threshold import get_threshold_estimator
+        self.config = config or OdometryConfig()
+        c = self.config.internal
+        kiss = load_config(None)
+        kiss.data.max_range, kiss.data.min_range, kiss.data.deskew = (
+            c.max_range_m, c.min_range_m, c.deskew)
+        kiss.mapping.voxel_size = c.voxel_size_m or c.max_range_m / 100.0
+        kiss.mapping.max_points_per_voxel = c.max_points_per_voxel
+        kiss.registration.max_num_iterations = c.max_iterations
+        kiss.registration.convergence_criterion = c.convergence_criterion
+        kiss.registration.max_num_threads = c.max_threads
+        kiss.adaptive_threshold.initial_threshold = c.initial_threshold_m
+        kiss.adaptive_threshold.min_motion_th = c.min_motion_m
+        self.kiss_config = kiss
+        self._preprocessor = get_preprocessor(kiss)
+        self._registration = get_registration(kiss)
+        self._map = get_voxel_hash_map(kiss)
+        self._threshold = get_threshold_estimator(kiss)
+        self._floor = np.diag(np.asarray(self.config.min_increment_sigmas) ** 2)
+        self.last_pose = np.eye(4)
+        self._last_delta = np.eye(4)
+        self._cumulative = np.zeros((6, 6))
+
+    def update(self, points_xyz: np.ndarray, stamp: float,
+               point_times: np.ndarray | None = None) -> OdometryEstimate:
+        """
+        Register one scan: (N, 3+) points in the sensor frame (metres), stamp in seconds.
+
+        point_times: (N,) per-point times in [0, 1] for deskewing (config.deskew). Returns
+        the estimate; the first scan defines the odometry origin (zero covariance).
+        """
+        from scipy.spatial import cKDTree
+        from kiss_icp.voxelization import voxel_down_sample
+        points = np.ascontiguousarray(np.asarray(points_xyz)[:, :3], dtype=np.float64)
+        times = np.zeros(len(points)) if point_times is None else np.asarray(point_times, float)
+        frame = self._preprocessor.preprocess(points, times, self._last_delta)
+        voxel = self.kiss_config.mapping.voxel_size
+        frame_down = voxel_down_sample(frame, voxel * 0.5)
+        source = voxel_down_sample(frame_down, voxel * 1.5)
+        sigma = self._threshold.get_threshold()
+        guess = self.last_pose @ self._last_delta
+        first = self._map.empty()
+        if first:
+            pose, increment_cov = guess, np.zeros((6, 6))
+        else:
+            pose = self._registration.align_points_to_map(
+                points=source, voxel_map=self._map, initial_guess=guess,
+                max_correspondance_distance=3.0 * sigma, kernel=sigma)
+            map_points = self._map.point_cloud()
+            tree = cKDTree(map_points, leafsize=32, balanced_tree=False, compact_nodes=False)
+            increment_cov = self._increment_covariance(source, pose, map_points, tree, sigma)
+        self._threshold.update_model_deviation(np.linalg.inv(guess) @ pose)
+        self._map.update(frame_down, pose)
+        increment = lie.inverse(self.last_pose) @ pose
+        self._last_delta, self.last_pose = increment, pose
+        self._cumulative = chain_increment(self._cumulative, pose, increment_cov)
+        return OdometryEstimate(float(stamp), pose, increment, increment_cov,
+                                self._cumulative.copy())
+
+    def _increment_covariance(self, source, pose, map_points, tree, sigma):
+        moved = source @ pose[:3, :3].T + pose[:3, 3]
+        dist, index = tree.query(moved, distance_upper_bound=3.0 * sigma)
+        ok = np.isfinite(dist)
+        if ok.sum() < 10:  # too few matches to estimate anything: the floor alone
+            return self._floor.copy()
+        cov = covariance_ros(moved[ok], map_points[index[ok]], pose, kernel=sigma)
+        # The map is fixed during ICP, so this is the increment's uncertainty, in frame i.
+        return self.config.covariance_scale * lie.ros_to_body(cov, pose) + self._floor
