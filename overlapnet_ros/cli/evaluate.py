@@ -14,8 +14,6 @@ import tempfile
 
 import numpy as np
 
-SIM_PREFIX = 'sim:'
-
 
 class _Head:
     """The first ``n`` scans of a sequence (dataset contract)."""
@@ -56,21 +54,12 @@ class _DiskCached:
         return points
 
 
-def simulator_config(spec: str, n_scans=None):
-    """Parse ``sim:SEED[:SCANS]`` (``--scans`` wins) into a SimulatorConfig."""
-    from overlapnet_ros.data.simulator import SimulatorConfig
-    parts = spec[len(SIM_PREFIX):].split(':')
-    if not 1 <= len(parts) <= 2 or not all(p.isdigit() for p in parts):
-        raise ValueError(f'{spec!r}: a simulated sequence is sim:SEED or sim:SEED:SCANS')
-    scans = n_scans or (int(parts[1]) if len(parts) == 2 else None)
-    return SimulatorConfig(seed=int(parts[0]), n_scans=scans)
-
-
 def open_sequence_for_evaluation(spec: str, poses=None, n_scans=None, scratch=None):
     """Open SEQUENCE (see the module docstring); ``scratch``: folder for simulated scans."""
-    if spec.startswith(SIM_PREFIX):
-        from overlapnet_ros.data.simulator import SimulatedSequence
-        return _DiskCached(SimulatedSequence(simulator_config(spec, n_scans)), scratch)
+    from overlapnet_ros.data.simulator import (parse_simulator_spec, SIM_PREFIX,
+                                               SimulatedSequence)
+    if spec.startswith(SIM_PREFIX):  # --scans wins over sim:SEED:SCANS
+        return _DiskCached(SimulatedSequence(parse_simulator_spec(spec, n_scans)), scratch)
     from overlapnet_ros.data.datasets import open_sequence
     sequence = open_sequence(spec, poses_file=poses)
     if sequence.poses is None:
@@ -105,7 +94,7 @@ def build_configs(args):
     """Build the DetectorConfig and EvaluationConfig from --config, then the flags."""
     import pydantic
     from overlapnet_ros.core.detection.detector import DetectorConfig
-    from overlapnet_ros.eval.evaluate import EvaluationConfig
+    from overlapnet_ros.eval.config import EvaluationConfig
     detector, evaluation = load_configs(args.config)
     if args.weights:
         detector['weights'] = args.weights
@@ -131,7 +120,7 @@ def build_configs(args):
 def run(args) -> int:
     """Evaluate and print a one-line JSON summary."""
     from overlapnet_ros.eval.baselines import BASELINES
-    from overlapnet_ros.eval.evaluate import evaluate_sequence
+    from overlapnet_ros.eval.pipeline import evaluate_sequence
     detector_config, config = build_configs(args)
     unknown = [b for b in config.baselines if b not in BASELINES]
     if unknown:

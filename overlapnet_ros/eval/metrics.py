@@ -147,17 +147,36 @@ def summarise(scores, first_hit, has_loop, n_values) -> dict:
     }
 
 
-def yaw_summary(overlap: np.ndarray, error: np.ndarray) -> dict:
-    """Mean, std, median (deg) of (M,) yaw errors, and the mean per GT-overlap bin."""
+# revisit kinds by the true relative heading |yaw| (degrees): [low, high)
+HEADINGS = {'same_direction': (0.0, 45.0), 'crossing': (45.0, 135.0), 'reverse': (135.0, 181.0)}
+
+
+def _errors(error: np.ndarray) -> dict:
+    return {'n': int(len(error)),
+            'mean': float(error.mean()) if len(error) else None,
+            'std': float(error.std()) if len(error) else None,
+            'median': float(np.median(error)) if len(error) else None,
+            'within_5deg': float((error <= 5.0).mean()) if len(error) else None}
+
+
+def yaw_summary(overlap: np.ndarray, error: np.ndarray, true_yaw=None) -> dict:
+    """
+    Yaw errors (M,) in degrees: mean, std, median, share within 5 deg, per overlap bin.
+
+    true_yaw: (M,) true relative yaws; then also per revisit kind (``HEADINGS``: same
+    direction, crossing, reverse).
+    """
     by_overlap = []
     for lo, hi in ((0.3, 0.5), (0.5, 0.7), (0.7, 0.9), (0.9, 1.0)):
         inside = (overlap > lo) & (overlap <= hi)
         by_overlap.append({'overlap_min': lo, 'overlap_max': hi, 'n': int(inside.sum()),
                            'mean': float(error[inside].mean()) if inside.any() else None})
-    return {'mean': float(error.mean()) if len(error) else None,
-            'std': float(error.std()) if len(error) else None,
-            'median': float(np.median(error)) if len(error) else None,
-            'n': int(len(error)), 'by_overlap': by_overlap}
+    out = _errors(error) | {'by_overlap': by_overlap}
+    if true_yaw is not None:
+        heading = np.abs(np.asarray(true_yaw, np.float64))
+        out['by_heading'] = {name: _errors(error[(heading >= lo) & (heading < hi)])
+                             for name, (lo, hi) in HEADINGS.items()}
+    return out
 
 
 def icp_summary(rows: np.ndarray) -> dict:

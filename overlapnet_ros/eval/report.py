@@ -82,7 +82,12 @@ def write_report(path, metrics: dict, plots: list[str]) -> Path:
         f"{_number(gate['true_loop_mahalanobis']['median'], 1)}, min "
         f"{_number(gate['true_loop_mahalanobis']['min'], 1)}.",
         f"- Yaw error over {yaw['n']} true-loop pairs: {_number(yaw['mean'], 2)}° ± "
-        f"{_number(yaw['std'], 2)}° (median {_number(yaw['median'], 2)}°).",
+        f"{_number(yaw['std'], 2)}° (median {_number(yaw['median'], 2)}°, "
+        f"{_number(yaw['within_5deg'], 3)} within 5°); "
+        + '; '.join(f"{name.replace('_', ' ')} {_number(part['mean'], 2)}° ± "
+                    f"{_number(part['std'], 2)}° ({part['n']} pairs, "
+                    f"{_number(part['within_5deg'], 3)} within 5°)"
+                    for name, part in yaw.get('by_heading', {}).items()) + '.',
         f"- ICP translation error on {icp['n']} true loops, median (mean): identity "
         f"{_number(icp['identity']['median'], 2)} m ({_number(icp['identity']['mean'], 2)} "
         f"m), yaw-seeded {_number(icp['yaw_seeded']['median'], 2)} m "
@@ -156,7 +161,7 @@ def write_outputs(out_dir, metrics, methods, scoring, truth, gt_poses, optimised
     written.append(plots.plot_trajectories(out / 'trajectories.png', gt_poses,
                                            scoring.poses, optimised,
                                            [(q, j) for q, j, _ in loops]))
-    written.append(plots.plot_yaw_error(out / 'yaw_error.png', *yaw))
+    written.append(plots.plot_yaw_error(out / 'yaw_error.png', *yaw[:2]))
     written.append(plots.plot_icp_error(out / 'icp_error.png', icp_rows[:, 2], icp_rows[:, 3],
                                         icp_rows[:, 4]))
     np.savez_compressed(

@@ -7,6 +7,18 @@ predicted overlap is the score that is thresholded.
 
 import numpy as np
 from overlapnet_ros.core.geometry.poses import wrap_deg
+from overlapnet_ros.eval import metrics as curve_metrics
+
+
+def pair_curve(scores, labels) -> curve_metrics.PRCurve:
+    """
+    Sweep the precision-recall curve of (M,) pair scores with (M,) true-loop labels.
+
+    Every pair is a prediction and every true-loop pair a positive (the recall denominator),
+    swept by ``eval.metrics.pr_curve``, the one definition of the curve.
+    """
+    labels = np.asarray(labels, dtype=bool).reshape(-1)
+    return curve_metrics.pr_curve(scores, labels, int(labels.sum()))
 
 
 def precision_recall(scores, labels):
@@ -16,45 +28,18 @@ def precision_recall(scores, labels):
     scores: (M,) float; labels: (M,) bool. Returns precision, recall, thresholds (each
     (T,)), where entry t counts every pair with score >= thresholds[t] as a detected loop.
     """
-    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
-    labels = np.asarray(labels, dtype=bool).reshape(-1)
-    order = np.argsort(-scores, kind='stable')
-    scores, labels = scores[order], labels[order]
-    # last index of each run of equal scores: ties are accepted or rejected together
-    last = np.flatnonzero(np.r_[np.diff(scores) != 0, True])
-    true_pos = np.cumsum(labels)[last]
-    detected = last + 1
-    precision = true_pos / detected
-    recall = true_pos / max(int(labels.sum()), 1)
-    return precision, recall, scores[last]
+    curve = pair_curve(scores, labels)
+    return curve.precision, np.nan_to_num(curve.recall), curve.thresholds
 
 
 def pr_auc(scores, labels) -> float:
-    """
-    Area under the precision-recall curve (trapezoids over recall), NaN without positives.
-
-    The curve starts at (recall 0, precision 1), as scikit-learn's ``precision_recall_curve``
-    followed by ``auc``, which the authors' evaluation used.
-    """
-    labels = np.asarray(labels, dtype=bool)
-    if not labels.any():
-        return float('nan')
-    precision, recall, _ = precision_recall(scores, labels)
-    precision = np.r_[1.0, precision]
-    recall = np.r_[0.0, recall]
-    return float(np.sum(np.diff(recall) * 0.5 * (precision[1:] + precision[:-1])))
+    """Area under the pair-level PR curve (``eval.metrics.pr_auc``); NaN without positives."""
+    return curve_metrics.pr_auc(pair_curve(scores, labels))
 
 
 def f1_max(scores, labels) -> float:
-    """Best F1 = 2PR / (P + R) over all thresholds; NaN without positives."""
-    labels = np.asarray(labels, dtype=bool)
-    if not labels.any():
-        return float('nan')
-    precision, recall, _ = precision_recall(scores, labels)
-    with np.errstate(invalid='ignore', divide='ignore'):
-        f1 = np.where(precision + recall > 0,
-                      2 * precision * recall / (precision + recall), 0.0)
-    return float(f1.max())
+    """Best F1 = 2PR / (P + R) over the pair-level curve; NaN without positives."""
+    return curve_metrics.f1_max(pair_curve(scores, labels))[0]
 
 
 def yaw_errors_deg(predicted_deg, true_deg) -> np.ndarray:

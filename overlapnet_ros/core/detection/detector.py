@@ -21,9 +21,10 @@ from typing import Literal
 import numpy as np
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
 from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.detection.loops import verify_ranked
 from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig, OdometryEstimate
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
-from overlapnet_ros.core.detection.verification import Verification, VerificationConfig, Verifier
+from overlapnet_ros.core.detection.verification import VerificationConfig, Verifier
 from overlapnet_ros.core.images.projection import ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
 import torch
@@ -203,16 +204,13 @@ class LoopDetector:
             result.candidate_indices, result.overlaps = indices, overlaps
             result.yaws_deg, result.mahalanobis = yaws, gate.mahalanobis
 
-        for position in self.selector.rank(overlaps, gate.mahalanobis)[:c.verify_top]:
-            match = int(indices[position])
-            verification = self.verifier.verify(scan.points, self.scans[match],
-                                                float(yaws[position]))
-            result.verifications.append((match, verification))
-            if verification.accepted:
-                result.loop = self._loop(scan, position, gate.rows, overlaps, yaws,
-                                         verification)
-                result.match_index = match
-                break
+        found = verify_ranked(
+            self.selector.rank(overlaps, gate.mahalanobis), indices,
+            self.cache.stamps[gate.rows], overlaps, yaws, scan.stamp,
+            lambda match, yaw: self.verifier.verify(scan.points, self.scans[match], yaw),
+            c.verify_top)
+        result.loop, result.match_index = found.loop, found.match_index
+        result.verifications = found.verifications
         result.timings_ms['verify'] = 1e3 * (time.perf_counter() - tick)
         self._remember(scan, pose, cov)
         self._count(result)
@@ -222,12 +220,6 @@ class LoopDetector:
                 point_times: np.ndarray | None = None) -> SearchResult:
         """Run ``embed`` then ``search`` on one scan."""
         return self.search(self.embed(points, stamp, point_times))
-
-    def _loop(self, scan, position, rows, overlaps, yaws, verification: Verification):
-        return LoopClosure(t_query=scan.stamp, t_match=float(self.cache.stamps[rows[position]]),
-                           overlap=float(overlaps[position]), yaw_deg=float(yaws[position]),
-                           fitness=float(verification.fitness), pose=verification.pose,
-                           cov=verification.covariance_ros)
 
     def _remember(self, scan: EmbeddedScan, pose, cov):
         row = self.cache.append(scan.stamp, scan.feature, pose, cov, scan_index=scan.index)

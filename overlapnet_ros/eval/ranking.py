@@ -1,0 +1,101 @@
+"""
+Ranking: each method's ordered candidates per query, from the scores of the pass.
+
+(a) ``ours_no_prior``: by predicted overlap; (b) ``ours_prior``: the selector's gate on the
+pass's odometry (``add_prior``), then its ranking (CovNearestOfTop10); the baselines: by
+descriptor distance. Every method ranks the same candidates of the same queries.
+"""
+
+from dataclasses import dataclass
+import time
+
+import numpy as np
+from overlapnet_ros.core.detection.selector import gate_candidates, rank_candidates, SelectorConfig
+from overlapnet_ros.eval.scoring import ScoringPass
+
+OURS = ('ours_no_prior', 'ours_prior')
+
+
+@dataclass
+class Ranking:
+    """One method's ranked candidates: per query (Q lists) scan indices, best first; scores."""
+
+    ranked: list
+    scores: np.ndarray
+    eligible: list  # per query, the candidate set the method chose from (scan indices)
+
+
+def prior_selector(detector_config) -> SelectorConfig:
+    """Return the selector settings of (b): the configured ones, se3 gate if none is set."""
+    selector = detector_config.selector
+    return selector if selector.gate != 'none' else selector.model_copy(update={'gate': 'se3'})
+
+
+def add_prior(scoring: ScoringPass, selector: SelectorConfig) -> None:
+    """
+    Fill ``scoring.mahalanobis``: each candidate's distance along the odometry chain.
+
+    The selector's own gate function (its gate type, eq. 16 for 'se3'), without a radius, on
+    the poses and cumulative covariances of the pass.
+    """
+    every = selector.model_copy(update={'sigma': float('inf'), 'max_candidates': None,
+                                        'exclude_recent': 0})
+    scoring.mahalanobis = []
+    for q, cand in zip(scoring.queries, scoring.candidates):
+        dist = np.full(len(cand), np.nan)
+        if len(cand):
+            gate = gate_candidates(every, int(q), cand, scoring.poses[q],
+                                   scoring.covariances[q], scoring.poses[cand],
+                                   scoring.covariances[cand])
+            dist[gate.rows] = gate.mahalanobis
+        scoring.mahalanobis.append(dist)
+
+
+def gated_positions(scoring: ScoringPass, k: int, selector: SelectorConfig) -> np.ndarray:
+    """Positions into query k's candidates inside the prior gate (``add_prior`` first)."""
+    return np.flatnonzero(scoring.mahalanobis[k] <= selector.sigma)
+
+
+def rank_ours(scoring: ScoringPass, selector: SelectorConfig, n_keep: int) -> dict:
+    """
+    Rankings of (a) no prior (overlap order) and (b) the gate + the configured ranking.
+
+    (b) orders the gated candidates as the node does with min_overlap 0 (CovNearestOfTop10:
+    the top_k overlaps by Mahalanobis distance), then the other gated ones by overlap.
+    """
+    out = {name: Ranking([], np.full(len(scoring.queries), np.nan), []) for name in OURS}
+    for k, (cand, overlap) in enumerate(zip(scoring.candidates, scoring.overlaps)):
+        order = np.argsort(-overlap, kind='stable')
+        a = out['ours_no_prior']
+        a.ranked.append(cand[order[:n_keep]])
+        a.eligible.append(cand)
+        if len(order):
+            a.scores[k] = overlap[order[0]]
+        dist = scoring.mahalanobis[k]
+        gated = gated_positions(scoring, k, selector)
+        head = gated[rank_candidates(overlap[gated], dist[gated], selector.mode,
+                                     selector.top_k, min_overlap=0.0)]
+        rest = gated[np.argsort(-overlap[gated], kind='stable')]
+        order_b = np.concatenate([head, rest[~np.isin(rest, head)]])
+        b = out['ours_prior']
+        b.ranked.append(cand[order_b[:n_keep]])
+        b.eligible.append(cand[gated])
+        if len(order_b):
+            b.scores[k] = overlap[order_b[0]]
+    return out
+
+
+def rank_baseline(baseline, descriptors: np.ndarray, scoring: ScoringPass, n_keep: int,
+                  timings: list) -> Ranking:
+    """Rank each query's candidates by a baseline's distance (score: minus the distance)."""
+    ranking = Ranking([], np.full(len(scoring.queries), np.nan), [])
+    for k, (q, cand) in enumerate(zip(scoring.queries, scoring.candidates)):
+        tick = time.perf_counter()
+        dist = baseline.distances(descriptors[q], descriptors[cand]) if len(cand) else []
+        timings.append(1e3 * (time.perf_counter() - tick))
+        order = np.argsort(np.asarray(dist), kind='stable')
+        ranking.ranked.append(cand[order[:n_keep]])
+        ranking.eligible.append(cand)
+        if len(order):
+            ranking.scores[k] = -float(dist[order[0]])
+    return ranking
