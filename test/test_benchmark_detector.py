@@ -4,7 +4,7 @@ Detector speed at the sensor rate: intake and search latency on a 10 Hz replay.
 The 10 real KITTI 00 scans (~124k points each) are replayed forth and back (0-9, 9-0, ...),
 so that after the first 100 scans (exclude_recent) every query has revisits to score and
 verify, with the node's defaults otherwise (KISS-ICP odometry, se3 gate, top_k 10). Two
-variants: in-process (the node's intake + SearchWorker, no DDS) and the node over DDS.
+variants: in-process (the node's intake + QueueWorker, no DDS) and the node over DDS.
 Targets: intake <= 50 ms median, search <= 500 ms p95, no scan dropped at 1x.
 Run: ``pytest -m benchmark -s test/test_benchmark_detector.py``.
 """
@@ -15,13 +15,14 @@ from types import SimpleNamespace
 
 import numpy as np
 from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+from overlapnet_ros.core.detection.worker import QueueWorker
 from overlapnet_ros.core.images.pointcloud import decode_fields, encode_xyzi
 from overlapnet_ros.core.network.checkpoint import (default_weights_path, load_checkpoint,
                                                     save_checkpoint)
 from overlapnet_ros.core.network.model import OverlapNet
 from overlapnet_ros.data.scan_files import read_scan
 from overlapnet_ros.ros.detector_messages import LatencyWindow
-from overlapnet_ros.ros.detector_node import Intake, SearchWorker
+from overlapnet_ros.ros.detector_node import Intake
 import pytest
 from test_detector_node import cloud_message, Listener, ros, spin_until, start_node, stop, T0
 import torch
@@ -76,7 +77,7 @@ def test_in_process_intake_and_search_keep_up_at_10_hz(kitti_dir):
         gated.append(result.n_gated)
         loops.append(result.loop is not None)
 
-    worker = SearchWorker(process, queue_size=5)
+    worker = QueueWorker(process, queue_size=5)
     start = time.perf_counter()
     late = 0
     for k, scan_id in enumerate(ping_pong(N_SCANS)):

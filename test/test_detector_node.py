@@ -1,10 +1,11 @@
 """
 The ``detector`` node in its own process, driven over real DDS on loopback.
 
-The test process publishes real KITTI clouds (and malformed ones), or simulator scans with
-ground-truth odometry, and reads ``/diagnostics``, ``/overlapnet/odometry``,
-``/loop_closures`` and its markers; it stops the node with signals and restarts it on a
-saved cache.
+The test process publishes real KITTI clouds (KITTI 00 revisits, scans of other
+sequences, malformed clouds), or simulator scans with ground-truth odometry, and reads
+``/diagnostics``, ``/overlapnet/odometry``, ``/loop_closures`` and its markers; every loop is
+checked against the ground truth (overlap, pose). It stops the node with signals and
+restarts it on a saved cache.
 """
 
 import os
@@ -12,7 +13,6 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -20,13 +20,15 @@ from nav_msgs.msg import Odometry
 import numpy as np
 from overlapnet_ros.core.detection.feature_cache import FeatureCache
 from overlapnet_ros.core.detection.loop_record import LABEL, LoopClosure
-from overlapnet_ros.core.geometry.poses import relative_pose
+from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
+from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
 from overlapnet_ros.core.images.pointcloud import encode_xyzi
 from overlapnet_ros.core.network.checkpoint import default_weights_path, save_checkpoint
 from overlapnet_ros.core.network.model import OverlapNet
+from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.data.scan_files import read_scan
 from overlapnet_ros.ros.detector_messages import StampGaps
-from overlapnet_ros.ros.detector_node import configs_from_parameters, parameter_table, SearchWorker
+from overlapnet_ros.ros.detector_parameters import PARAMETERS
 from overlapnet_ros.ros.messages import (matrix_to_pose, pose_to_matrix, seconds_to_stamp,
                                          stamp_to_seconds)
 import pytest
@@ -96,8 +98,14 @@ def random_weights(tmp_path_factory):
 
 
 @pytest.fixture(scope='module')
-def kitti_scans(kitti_dir):
-    return [read_scan(path) for path in sorted((kitti_dir / 'velodyne').glob('*.bin'))]
+def kitti(kitti_dir):
+    """KITTI 00 scans 0-9 with their LiDAR poses (from poses.txt and calib.txt)."""
+    return KittiSequence(kitti_dir)
+
+
+@pytest.fixture(scope='module')
+def kitti_scans(kitti):
+    return [kitti[i] for i in range(len(kitti))]
 
 
 def spin_until(executor, predicate, timeout_s, what, process=None):
@@ -170,31 +178,51 @@ class Listener:
                    process)
 
 
-def test_node_skips_malformed_clouds_publishes_odometry_and_closes_loops(
-        ros, tmp_path, random_weights, kitti_scans, kitti_dir):
-    """
-    KITTI 00 scans 0-9 forth and back with malformed clouds in between (default QoS).
+def shipped_model():
+    """Return the shipped model's path (the loop tests check behaviour, not its numbers)."""
+    if not default_weights_path().is_file():
+        pytest.skip(f'default model not trained yet ({default_weights_path()} missing)')
+    return default_weights_path()
 
-    On the way back each scan is a revisit of its own copy: the Mahalanobis gate of the
-    KISS-ICP odometry passes the copy, and ICP seeded with the correlation head's yaw (0 for
-    identical features, whatever the weights) closes the loop at the identity.
+
+def check_true_loop(loop, query_scan, match_scan, kitti):
+    """Assert that a loop between two KITTI 00 scans is true and has the true pose."""
+    overlap, _ = overlap_and_yaw(kitti[query_scan], kitti.poses[query_scan], kitti[match_scan],
+                                 kitti.poses[match_scan])
+    truth = relative_pose(kitti.poses[match_scan], kitti.poses[query_scan])
+    shift, angle = pose_error(loop.pose, truth)
+    assert overlap > 0.3, (query_scan, match_scan, overlap)
+    assert shift < 0.3 and angle < 2.0, (query_scan, match_scan, shift, angle)
+
+
+def test_node_skips_malformed_clouds_publishes_odometry_and_closes_true_loops(
+        ros, tmp_path, kitti_scans, kitti):
+    """
+    KITTI 00: the even scans 0-8 out, the odd scans 9-1 back, malformed clouds in between.
+
+    Every way-back scan is a real revisit of the way out, 0.7-1.4 m from the nearest scan
+    there, each cloud its own (nothing is published twice). Shipped model, default
+    min_overlap and top_k, KISS-ICP odometry (checked against the ground truth), no gate:
+    over this 10 m drive KISS-ICP's covariance is so tight that the 3-sigma gate would
+    refuse a 1 m revisit (the gate is tested in test_selector.py and on the simulator
+    below). Every loop must be true, its pose within 0.3 m / 2 deg of poses.txt's.
     """
     node, executor = ros
     log_path = tmp_path / 'node.log'
-    process = start_node(log_path, f'weights:={random_weights}', 'diagnostics_period_s:=0.1',
-                         'exclude_recent:=5', 'top_k:=20', 'min_overlap:=0.0',
-                         'cloud_reliability:=reliable')
+    process = start_node(log_path, f'weights:={shipped_model()}', 'diagnostics_period_s:=0.1',
+                         'exclude_recent:=3', 'gate:=none', 'cloud_reliability:=reliable')
     try:
         io = Listener(node)
         io.wait_ready(executor, process)
-        order = list(range(10)) + list(range(9, -1, -1))
+        order = [0, 2, 4, 6, 8, 9, 7, 5, 3, 1]
         stamps = T0 + 0.1 * np.arange(len(order))
+        defects = malformed_clouds(kitti_scans[0], T0)
         for k, (scan, stamp) in enumerate(zip(order, stamps)):
             io.publish_and_wait(executor, cloud_message(kitti_scans[scan], stamp),
                                 'scans_searched', process)
-            if k % 5 == 2:
-                defects = malformed_clouds(kitti_scans[0], stamp + 0.05)
-                io.publish_and_wait(executor, defects[k // 5][1], 'scans_malformed', process)
+            if k in (1, 3, 5, 7):  # stamped as the scan before: no gap in the stamps
+                defect = malformed_clouds(kitti_scans[0], stamp)[k // 2][1]
+                io.publish_and_wait(executor, defect, 'scans_malformed', process)
         spin_until(executor, lambda: len(io.odometry) == len(order)
                    and io.count('loops_published') == len(io.loops), 20, 'all messages')
         values = io.values()
@@ -215,34 +243,37 @@ def test_node_skips_malformed_clouds_publishes_odometry_and_closes_loops(
         assert {m.header.frame_id for m in io.odometry} == {'odom'}
         assert {m.child_frame_id for m in io.odometry} == {'velodyne'}
         poses = np.array([pose_to_matrix(m.pose.pose) for m in io.odometry])
-        gt = np.loadtxt(kitti_dir / 'poses.txt')[:, :12].reshape(-1, 3, 4)
-        travelled = np.linalg.norm(poses[9, :3, 3] - poses[0, :3, 3])
-        assert travelled == pytest.approx(np.linalg.norm(gt[9, :, 3] - gt[0, :, 3]), abs=0.2)
-        assert np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3]) < 0.2  # back at scan 0
+        for k, scan in enumerate(order):
+            shift, _ = pose_error(relative_pose(poses[0], poses[k]),
+                                  relative_pose(kitti.poses[0], kitti.poses[scan]))
+            assert shift < 0.3, (scan, shift)
         covariances = np.array([m.pose.covariance for m in io.odometry]).reshape(-1, 6, 6)
         assert np.all(np.linalg.eigvalsh(covariances[1:]).min(axis=1) > 0)
-        assert covariances[9, 0, 0] > covariances[1, 0, 0]  # it grows along the path
+        assert covariances[4, 0, 0] > covariances[1, 0, 0]  # it grows along the path
 
-        # Loops: the way back closes on the way out, each scan on its own copy.
-        assert len(io.loops) >= 5, log_path.read_text()
+        # Loops: real revisits, checked against the ground truth.
         assert values['icp_accepted'] == str(len(io.loops))
+        revisits = set()
         for msg in io.loops:
             assert (msg.layout.dim[0].label, msg.layout.dim[0].size,
                     msg.layout.dim[0].stride) == (LABEL, 48, 48)
             loop = LoopClosure.from_array(msg.data)
             query = int(np.argmin(np.abs(stamps - loop.t_query)))
             match = int(np.argmin(np.abs(stamps - loop.t_match)))
-            assert query >= 10 and order[query] == order[match] and query - match > 5
-            assert np.linalg.norm(loop.pose[:3, 3]) < 0.05
-            assert np.degrees(Rotation.from_matrix(loop.pose[:3, :3]).magnitude()) < 0.5
+            assert query - match > 3
+            check_true_loop(loop, order[query], order[match], kitti)
+            if query >= 5:
+                revisits.add(query)
+        assert len(revisits) >= 3, log_path.read_text()  # of the 5 way-back scans
         assert len(io.markers) == len(io.loops)
-        for marker in io.markers:
-            line = marker.markers[0]
+        for marker, msg in zip(io.markers, io.loops):
+            line, loop = marker.markers[0], LoopClosure.from_array(msg.data)
             assert line.type == Marker.LINE_LIST and line.header.frame_id == 'odom'
-            query = int(np.argmin(np.abs(stamps - stamp_to_seconds(line.header.stamp))))
+            assert stamp_to_seconds(line.header.stamp) == pytest.approx(loop.t_query, abs=1e-6)
+            query = int(np.argmin(np.abs(stamps - loop.t_query)))
+            match = int(np.argmin(np.abs(stamps - loop.t_match)))
             ends = np.array([[p.x, p.y, p.z] for p in line.points])
-            np.testing.assert_allclose(ends[0], poses[query, :3, 3], atol=1e-6)
-            assert np.linalg.norm(ends[0] - ends[1]) < 0.2  # the copy's odometry position
+            np.testing.assert_allclose(ends, poses[[query, match], :3, 3], atol=1e-6)
 
         # A burst: whatever the queue does, every received cloud is accounted for.
         for k in range(10):
@@ -262,13 +293,72 @@ def test_node_skips_malformed_clouds_publishes_odometry_and_closes_loops(
     assert 'Traceback' not in log
 
 
-def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, random_weights,
-                                                         kitti_scans):
+# Scans of other KITTI sequences, never near KITTI 00's first 10: the frames of 01-10 that
+# the shipped model scored highest against them (predicted overlap up to 0.48, above the
+# default min_overlap), so that the verification, not the network alone, must refuse them.
+FOREIGN_SCANS = ('01/velodyne/000000.bin', '04/velodyne/000005.bin', '08/velodyne/000009.bin',
+                 '10/velodyne/000009.bin')
+
+
+def test_revisits_close_true_loops_and_scans_of_elsewhere_close_none(
+        ros, tmp_path, kitti_scans, kitti, kitti_dir):
+    """
+    KITTI 00 even scans 0-8, four scans of other sequences, then the odd scans 9-1.
+
+    No odometry prior (odometry_source none): every scan more than exclude_recent (3) back
+    is a candidate, the foreign scans included, so only the network (shipped model, default
+    min_overlap) and the ICP verification decide. Every revisit of the way out must close a
+    true loop with the ground-truth pose, and no loop may start or end at a foreign scan.
+    """
+    foreign = [read_scan(kitti_dir.parent / name) for name in FOREIGN_SCANS]
+    stream = ([('00', s) for s in (0, 2, 4, 6, 8)] + [('foreign', k) for k in range(4)]
+              + [('00', s) for s in (9, 7, 5, 3, 1)])
+    stamps = T0 + 0.1 * np.arange(len(stream))
+    node, executor = ros
+    log_path = tmp_path / 'node.log'
+    process = start_node(log_path, f'weights:={shipped_model()}', 'odometry_source:=none',
+                         'exclude_recent:=3', 'cloud_reliability:=reliable',
+                         'diagnostics_period_s:=0.1')
+    try:
+        io = Listener(node)
+        io.wait_ready(executor, process)
+        for (source, index), stamp in zip(stream, stamps):
+            points = kitti_scans[index] if source == '00' else foreign[index]
+            io.publish_and_wait(executor, cloud_message(points, stamp), 'scans_searched',
+                                process)
+        spin_until(executor, lambda: io.count('loops_published') == len(io.loops), 20,
+                   'the loops', process)
+        values = io.values()
+        code, log = stop(process, log_path)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert code == 0, log
+    # Every foreign scan was scored: as a query against the earlier scans, and as a
+    # candidate of every later one.
+    eligible = sum(max(0, k - 3) for k in range(len(stream)))
+    assert values['candidates_gated'] == values['heads_evaluated'] == str(eligible)
+    assert values['scans_searched'] == str(len(stream))
+    assert not io.odometry and not io.markers  # no odometry: nothing to draw
+    found = {}
+    for msg in io.loops:
+        loop = LoopClosure.from_array(msg.data)
+        query = int(np.argmin(np.abs(stamps - loop.t_query)))
+        match = int(np.argmin(np.abs(stamps - loop.t_match)))
+        assert stream[query][0] == stream[match][0] == '00', (
+            f'false loop {stream[query]} -> {stream[match]}\n{log}')
+        check_true_loop(loop, stream[query][1], stream[match][1], kitti)
+        found[stream[query][1]] = stream[match][1]
+    print(f'\nloops (KITTI 00 scan -> scan): {found}')
+    assert len(set(found) & {9, 7, 5, 3, 1}) >= 4, log  # the revisits, bar one at most
+
+
+def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, kitti_scans, kitti):
     node, executor = ros
     cache_dir, log_path = tmp_path / 'cache', tmp_path / 'node.log'
-    params = (f'weights:={random_weights}', f'persistence_dir:={cache_dir}',
-              'diagnostics_period_s:=0.1', 'exclude_recent:=0', 'top_k:=20',
-              'min_overlap:=0.0', 'verify_top:=3', 'cloud_reliability:=reliable')
+    params = (f'weights:={shipped_model()}', f'persistence_dir:={cache_dir}',
+              'diagnostics_period_s:=0.1', 'exclude_recent:=0', 'verify_top:=3',
+              'cloud_reliability:=reliable')
     first_stamps = T0 + 0.1 * np.arange(3)
     process = start_node(log_path, *params)
     try:
@@ -295,15 +385,17 @@ def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, random_w
         spin_until(executor, lambda: io.values().get('cache_session') == '1'
                    and io.cloud_pub.get_subscription_count() > 0, 60, 'the restart', process)
         assert io.values()['cache_entries'] == '3'
-        # Scan 6 again: the first run's scans (0, 3, 6, within 4.3 m) are candidates,
-        # ungated across sessions; its own copy verifies at the identity.
-        io.publish_and_wait(executor, cloud_message(kitti_scans[6], T0 + 10.0),
+        # Scan 5, new: the first run's scans 0, 3, 6 (within 4.3 m of it) are candidates,
+        # ungated across sessions; the loop must be a true one into that first run.
+        io.publish_and_wait(executor, cloud_message(kitti_scans[5], T0 + 10.0),
                             'scans_searched', process)
         assert io.values()['cache_entries'] == '4'
         spin_until(executor, lambda: io.loops, 10, 'a loop into the first session', process)
         loop = LoopClosure.from_array(io.loops[0].data)
         assert loop.t_query == pytest.approx(T0 + 10.0)
-        assert np.min(np.abs(first_stamps - loop.t_match)) < 1e-6
+        match = int(np.argmin(np.abs(first_stamps - loop.t_match)))
+        assert abs(first_stamps[match] - loop.t_match) < 1e-6
+        check_true_loop(loop, 5, 3 * match, kitti)
         assert not io.markers  # no line between two odometry frames
         code, log = stop(process, log_path, signal.SIGTERM)
     finally:
@@ -341,7 +433,6 @@ def test_loop_found_over_dds_is_a_true_loop(ros, tmp_path):
 
 def check_simulated_loop(ros, tmp_path, weights, *params):
     """Run the scenario of ``test_loop_found_over_dds_is_a_true_loop``: weights, params."""
-    from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
     from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
     seq = SimulatedSequence(SimulatorConfig(seed=0))
     first = list(range(30, 51))
@@ -478,7 +569,7 @@ def flatten(tree, prefix=''):
 def test_params_file_lists_every_parameter_with_its_default():
     params = yaml.safe_load((ROOT / 'config' / 'detector.yaml').read_text())
     params = dict(flatten(params['detector']['ros__parameters']))
-    table = {p.name: p for p in parameter_table()}
+    table = {p.name: p for p in PARAMETERS}
     assert set(params) == set(table)
     for name, value in params.items():
         assert value == table[name].default, name
@@ -487,49 +578,13 @@ def test_params_file_lists_every_parameter_with_its_default():
                  'exclude_recent', 'sigma', 'top_k', 'min_overlap', 'mode', 'weights', 'device',
                  'lio_sam_topic', 'persistence_dir', 'queue_size'):
         assert name in params
-    node, config = configs_from_parameters(params)
+    node, config = PARAMETERS.validate(params)
     assert config.weights is None and config.persistence_dir is None
     assert config.cache.max_entries is None and config.selector.max_candidates is None
-    node, config = configs_from_parameters(dict(params, top_k=7, mode='best_overlap',
-                                                **{'cache.max_entries': 500}))
+    node, config = PARAMETERS.validate(dict(params, top_k=7, mode='best_overlap',
+                                            **{'cache.max_entries': 500}))
     assert (config.selector.top_k, config.selector.mode, config.cache.max_entries) == (
         7, 'best_overlap', 500)
-
-
-def test_search_worker_keeps_order_drops_as_told_and_survives_errors():
-    gate, done = threading.Event(), []
-
-    def process(item):
-        gate.wait(10)  # hold the worker on its first item until the queue is filled
-        if item == 'bad':
-            raise RuntimeError('broken scan')
-        done.append(item)
-
-    errors = []
-    worker = SearchWorker(process, queue_size=2, on_error=errors.append)
-    assert worker.submit(0)
-    deadline = time.monotonic() + 5
-    while worker.idle() or len(worker):  # until the worker holds item 0
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
-    assert [worker.submit(k) for k in (1, 'bad', 3)] == [True, True, False]  # 1 dropped
-    gate.set()
-    while not worker.idle():
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
-    assert done == [0, 3] and worker.dropped == 1 and worker.errors == 1
-    assert worker.processed == 2 and str(errors[0]) == 'broken scan'
-    assert worker.stop() == 0
-
-    gate.clear()
-    newest = SearchWorker(process, queue_size=1, drop_policy='drop_newest')
-    newest.submit('held')
-    while newest.idle() or len(newest):
-        time.sleep(0.001)
-    assert newest.submit('kept') and not newest.submit('refused')
-    assert newest.dropped == 1
-    assert newest.stop(timeout_s=0.1) == 1  # 'kept' was waiting: discarded at shutdown
-    gate.set()
 
 
 def test_stamp_gaps_count_clouds_lost_upstream():

@@ -1,4 +1,9 @@
-"""``overlapnet replay``: playback timing, streaming MCAP reads, and real DDS traffic."""
+"""
+``overlapnet replay``: playback schedule, streaming MCAP reads, and real DDS traffic.
+
+The schedule is asserted on a fake clock; wall-clock timing is measured, not asserted, in
+``test_benchmark_replay.py``.
+"""
 
 import json
 import os
@@ -221,8 +226,45 @@ class Listener:
         self.context.try_shutdown()
 
 
+def test_replay_sends_each_message_at_its_stamp_over_the_rate(bags, sequence, monkeypatch):
+    """
+    The real ``replay`` in this process on a fake clock: the schedule, not the machine's load.
+
+    Each message must go out (bag order, both topics) exactly (stamp - first) / rate seconds
+    of the clock after the first one, and the clock must be ticked between them.
+    """
+    from overlapnet_ros.ros import replay as replay_module
+    for name, value in (('ROS_DOMAIN_ID', '64'), ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')):
+        monkeypatch.setenv(name, value)
+    clock, sent, ticks = FakeClock(), [], []
+
+    class RecordingPacer(Pacer):
+        def __init__(self, rate, clock_hz):
+            super().__init__(rate, clock_hz, now=clock.now, sleep=clock.sleep)
+
+        def wait(self, stamp_ns, on_tick=None):
+            def tick(bag_ns):
+                ticks.append(bag_ns)
+                on_tick(bag_ns)
+
+            lateness = super().wait(stamp_ns, tick if on_tick else None)
+            sent.append((clock.t - 100.0, stamp_ns))  # replay publishes right after
+            return lateness
+
+    monkeypatch.setattr(replay_module, 'Pacer', RecordingPacer)
+    summary = replay_module.replay(bags['mcap'], rate=2.5, clock_hz=20.0, report=lambda s: None)
+    assert summary['messages'] == {'/points': 15, '/ground_truth': 15}
+    stamps_ns = np.round(sequence.timestamps * 1e9).astype(np.int64)
+    assert [stamp for _, stamp in sent] == np.repeat(stamps_ns, 2).tolist()  # bag order
+    wall = np.array([t for t, _ in sent])
+    np.testing.assert_allclose(wall, np.repeat(stamps_ns - stamps_ns[0], 2) * 1e-9 / 2.5,
+                               atol=1e-9)
+    # 20 Hz of clock at rate 2.5: a tick per 0.125 s of bag time, never ahead of a message.
+    assert len(ticks) == pytest.approx(1.4 / 0.125, abs=2) and np.all(np.diff(ticks) > 0)
+
+
 @pytest.mark.parametrize('storage,domain_id', [('mcap', 60), ('sqlite3', 61)])
-def test_replay_publishes_every_message_bit_exactly_on_time(
+def test_replay_publishes_every_message_bit_exactly_in_order_and_paced(
         sequence, bags, storage, domain_id, monkeypatch):
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     remap = storage == 'sqlite3'  # also check --remap on one of the two
@@ -255,10 +297,13 @@ def test_replay_publishes_every_message_bit_exactly_on_time(
     stamps_ns = np.round(sequence.timestamps * 1e9).astype(np.int64)
     assert (np.diff(listener.clock) > 0).all() and len(listener.clock) > 20
     assert listener.clock[0] == stamps_ns[0] and listener.clock[-1] == stamps_ns[-1]
-    # 1.4 s of bag at rate 2: 0.7 s between the first and the last cloud.
-    received = listener.clouds[-1][0] - listener.clouds[0][0]
-    assert 0.55 < received < 1.2 and 0.6 < summary['wall_s'] < 1.2
+    # 1.4 s of bag at rate 2: the last message cannot go out before 0.7 s (a busy machine
+    # only makes it later; the exact schedule is checked on a fake clock above, the real
+    # timing in test_benchmark_replay.py).
     assert summary['bag_s'] == pytest.approx(1.4)
+    assert summary['wall_s'] >= 0.699
+    arrivals = [t for t, _ in listener.clouds]
+    assert arrivals == sorted(arrivals)
 
 
 def test_replay_loops_until_interrupted(sequence, bags, monkeypatch):

@@ -123,8 +123,9 @@ def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
         while time.monotonic() < deadline and detector.poll() is None:
             d = collector.diagnostics
             done = float(d.get('scans_searched', 0)) + float(d.get('scans_dropped_load', 0))
-            if d and done >= float(d.get('scans_received', n_scans)) and \
-                    float(d.get('scans_received', 0)) >= n_scans:
+            # A cloud lost on the way (a full reader history) shows as a stamp gap.
+            arrived = float(d.get('scans_received', 0)) + float(d.get('scans_missed_upstream', 0))
+            if d and done >= float(d.get('scans_received', n_scans)) and arrived >= n_scans:
                 break
             time.sleep(0.5)
         time.sleep(2.0)  # the last loop records and diagnostics

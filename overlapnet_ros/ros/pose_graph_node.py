@@ -1,10 +1,12 @@
 """
 ROS 2 node ``pose_graph``: odometry + ``/loop_closures`` -> GTSAM iSAM2 -> optimised path.
 
-Thin layer over ``overlapnet_ros.core.mapping.pose_graph``: it converts messages, calls the core,
-publishes the path, the corrected pose and diagnostics, and writes the trajectory (KITTI and
-TUM) on ``~/save`` and at shutdown. Run: ``ros2 run overlapnet_ros pose_graph --ros-args
---params-file config/pose_graph.yaml`` (or ``python -m overlapnet_ros.ros.pose_graph_node``).
+Thin layer over ``overlapnet_ros.core.mapping.pose_graph``: it converts messages, calls the
+core, publishes the path, the corrected pose and diagnostics, and writes the trajectory (KITTI
+and TUM) on ``~/save`` and at shutdown. Its parameters are NodeConfig's and PoseGraphConfig's
+fields, declared and validated by ``ros.parameters``.
+Run: ``ros2 run overlapnet_ros pose_graph --ros-args --params-file config/pose_graph.yaml``
+(or ``python -m overlapnet_ros.ros.pose_graph_node``).
 """
 
 from pathlib import Path
@@ -19,8 +21,8 @@ from overlapnet_ros.core.mapping.trajectory import write_trajectory
 from overlapnet_ros.ros.messages import (diagnostic_status, loop_closure_from_message,
                                          odometry_to_arrays, path_message,
                                          pose_with_covariance_message)
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from rcl_interfaces.msg import ParameterDescriptor
+from overlapnet_ros.ros.parameters import ParameterSchema
+from pydantic import BaseModel, ConfigDict, Field
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -28,9 +30,6 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 import yaml
-
-# Overrides that every node accepts besides its own parameters.
-_STANDARD_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 
 
 class NodeConfig(BaseModel):
@@ -54,9 +53,8 @@ class NodeConfig(BaseModel):
     diagnostics_period_s: float = Field(1.0, gt=0, description='seconds between diagnostics')
 
 
-def _describe_errors(error: ValidationError) -> str:
-    return '; '.join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']} (got {e['input']!r})"
-                     for e in error.errors())
+# Flat: every setting of both models is a parameter of its own name.
+PARAMETERS = ParameterSchema((NodeConfig, PoseGraphConfig))
 
 
 class PoseGraphNode(Node):
@@ -64,7 +62,7 @@ class PoseGraphNode(Node):
 
     def __init__(self):
         super().__init__('pose_graph')
-        self.settings, graph_config = self._read_parameters()
+        self.settings, graph_config = PARAMETERS.declare(self)  # validated, all at once
         self.graph = PoseGraph(graph_config)
         self.bad_messages = {'odometry': 0, 'loop': 0}
         self._logged_rejections = 0
@@ -86,28 +84,6 @@ class PoseGraphNode(Node):
         self.get_logger().info(
             f'pose graph: {s.odometry_topic} + {s.loop_topic} -> {s.path_topic}; '
             f'{graph_config.robust_kernel} kernel, outlier chi2 > {self.graph.chi2_threshold:.1f}')
-
-    def _read_parameters(self):
-        """Declare every parameter with its description; validate them all at once."""
-        values = {}
-        for model in (NodeConfig, PoseGraphConfig):
-            for name, field in model.model_fields.items():
-                default = field.default
-                default = list(default) if isinstance(default, tuple) else default
-                descriptor = ParameterDescriptor(description=field.description or '',
-                                                 read_only=True, dynamic_typing=True)
-                values[name] = self.declare_parameter(name, default, descriptor).value
-        unknown = sorted(
-            name for name in getattr(self, '_parameter_overrides', {})
-            if name not in values and name not in _STANDARD_PARAMETERS
-            and not name.startswith('qos_overrides.'))
-        if unknown:
-            raise ValueError(f'unknown parameter(s): {", ".join(unknown)}')
-        try:
-            return (NodeConfig(**{k: values[k] for k in NodeConfig.model_fields}),
-                    PoseGraphConfig(**{k: values[k] for k in PoseGraphConfig.model_fields}))
-        except ValidationError as error:
-            raise ValueError(f'invalid parameters: {_describe_errors(error)}') from None
 
     def _on_odometry(self, msg: Odometry):
         start = time.perf_counter()
