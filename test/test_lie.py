@@ -72,11 +72,29 @@ def test_covariance_frames_agree_with_first_order_sampling():
                                atol=1e-14)
 
 
-def test_ros_to_body_matches_the_pose_graph_gtsam_conversion():
-    from overlapnet_ros.core.mapping.pose_graph import ros_to_tangent_covariance
+def test_inverse_is_the_rigid_inverse():
     rng = np.random.default_rng(3)
+    poses = lie.exp(_random_twists(rng, 200))
+    inverses = lie.inverse(poses)
+    np.testing.assert_allclose(inverses @ poses, np.broadcast_to(np.eye(4), poses.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(inverses, np.linalg.inv(poses), atol=1e-12)
+    # A quarter turn about z at (1, 2, 3): the inverse takes the point back to the origin.
+    quarter = np.array([[0.0, -1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 2.0], [0.0, 0.0, 1.0, 3.0],
+                        [0.0, 0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(lie.inverse(quarter)[:3, 3], [-2.0, 1.0, -3.0])
+    assert lie.inverse(poses[:3].reshape(3, 1, 4, 4)).shape == (3, 1, 4, 4)
+
+
+def test_ros_to_body_takes_a_pose_or_its_rotation():
+    rng = np.random.default_rng(4)
     pose = lie.exp(_random_twists(rng, 1))[0]
     a = rng.normal(size=(6, 6))
     cov_ros = a @ a.T
-    np.testing.assert_allclose(lie.to_gtsam_order(lie.ros_to_body(cov_ros, pose)),
-                               ros_to_tangent_covariance(cov_ros, pose[:3, :3]), atol=1e-12)
+    body = lie.ros_to_body(cov_ros, pose)
+    np.testing.assert_array_equal(lie.ros_to_body(cov_ros, pose[:3, :3]), body)
+    np.testing.assert_allclose(lie.body_to_ros(body, pose[:3, :3]), cov_ros, atol=1e-12)
+    # The rotation blocks are R^T cov R, not a function of the translation.
+    moved = pose.copy()
+    moved[:3, 3] += 100.0
+    np.testing.assert_array_equal(lie.ros_to_body(cov_ros, moved), body)

@@ -9,6 +9,7 @@ same place on lap 1, every 5 m, with 5 cm / 0.3 deg noise.
 import gtsam
 import numpy as np
 from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.mapping.pose_graph import (adjoint, PoseGraph, PoseGraphConfig,
                                                     ros_to_tangent_covariance,
                                                     tangent_to_ros_covariance)
@@ -48,7 +49,7 @@ def drifted(gt, rng, yaw_bias=2e-4, scale=0.002, sigma_t=0.01, sigma_r=0.003):
     """Odometry poses: the true steps with a yaw bias, scale error and noise."""
     out = [gt[0]]
     for k in range(1, len(gt)):
-        step = np.linalg.inv(gt[k - 1]) @ gt[k]
+        step = lie.inverse(gt[k - 1]) @ gt[k]
         step[:3, 3] *= 1.0 + scale
         noise = se3(yaw_bias + rng.normal(0, sigma_r), rng.normal(0, sigma_t, 3),
                     rng.normal(0, sigma_r), rng.normal(0, sigma_r))
@@ -62,7 +63,7 @@ def true_loops(gt, per_lap, rng, every=5):
     for query in range(per_lap, len(gt), every):
         match = query % per_lap
         noise = se3(rng.normal(0, 0.005), rng.normal(0, 0.05, 3))
-        loops.append((query, match, np.linalg.inv(gt[match]) @ gt[query] @ noise))
+        loops.append((query, match, lie.inverse(gt[match]) @ gt[query] @ noise))
     return loops
 
 
@@ -146,9 +147,9 @@ def test_residual_test_removes_a_wrong_loop_that_passed_the_gate():
                                       odometry_sigmas=(0.1, 0.1, 0.1, 0.02, 0.02, 0.02)))
     for k, pose in enumerate(odometry):
         graph.add_odometry(k * DT, pose, None)
-    wrong = np.linalg.inv(gt[0]) @ gt[per_lap] @ se3(xyz=(1.5, 0.0, 0.0))
+    wrong = lie.inverse(gt[0]) @ gt[per_lap] @ se3(xyz=(1.5, 0.0, 0.0))
     assert graph.add_loop(record(per_lap, 0, wrong)) == 'added'
-    statuses = [graph.add_loop(record(per_lap + j, j, np.linalg.inv(gt[j]) @ gt[per_lap + j]))
+    statuses = [graph.add_loop(record(per_lap + j, j, lie.inverse(gt[j]) @ gt[per_lap + j]))
                 for j in range(1, 10)]
     assert [r.reason for r in graph.rejected] == ['residual']
     assert graph.rejected[0].record.t_match == 0.0
@@ -270,7 +271,7 @@ def test_odometry_covariance_modes_give_the_propagated_marginal(mode):
         step = se3(yaw=0.1, xyz=(1.0, 0.1, 0.05), pitch=0.02)
         root = np.diag([0.02, 0.02, 0.02, 0.05, 0.05, 0.05]) @ rng.normal(0, 1, (6, 6))
         step_cov = root @ root.T / 6
-        adj = adjoint(np.linalg.inv(step))
+        adj = adjoint(lie.inverse(step))
         accumulated = adj @ accumulated @ adj.T + step_cov
         pose = pose @ step
         message = (tangent_to_ros_covariance(accumulated, pose[:3, :3]) if mode == 'accumulated'

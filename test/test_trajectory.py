@@ -1,6 +1,7 @@
 """Umeyama alignment, ATE, RPE and the KITTI / TUM trajectory files."""
 
 import numpy as np
+from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.mapping.trajectory import (align, ate_rmse, read_kitti, read_tum, rpe,
                                                     umeyama, write_kitti, write_trajectory,
                                                     write_tum)
@@ -74,7 +75,7 @@ def test_sim3_alignment_removes_scale_that_se3_keeps():
 def test_rpe_measures_a_known_per_step_error():
     gt = spiral(40)
     extra = pose(yaw=np.radians(1.0), xyz=(0.1, 0.0, 0.0))
-    steps = np.linalg.inv(gt[:-1]) @ gt[1:]
+    steps = lie.inverse(gt[:-1]) @ gt[1:]
     est = [gt[0]]
     for step in steps:
         est.append(est[-1] @ step @ extra)

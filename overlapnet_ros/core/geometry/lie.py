@@ -78,7 +78,13 @@ def log(pose: np.ndarray) -> np.ndarray:
 
 
 def inverse(pose: np.ndarray) -> np.ndarray:
-    """Rigid inverse of (..., 4, 4) transforms."""
+    """
+    Rigid inverse of (..., 4, 4) transforms: rotation R^T, translation -R^T t; float64.
+
+    The package's one inverse of a pose: exact for a rigid transform and cheaper than
+    ``np.linalg.inv``. Not for matrices that are only nearly rigid (e.g. a KITTI ``Tr`` read
+    from 7-digit text), where the general inverse is the right one.
+    """
     pose = np.asarray(pose, dtype=np.float64)
     rot_t = np.swapaxes(pose[..., :3, :3], -1, -2)
     out = np.zeros(pose.shape)
@@ -114,12 +120,16 @@ def _rotation_blocks(rot: np.ndarray) -> np.ndarray:
 
 
 def body_to_ros(cov_body: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Body-frame covariances of (..., 4, 4) poses -> ROS (parent-axes) covariances."""
+    """
+    Body-frame covariances of (..., 4, 4) poses -> ROS (parent-axes) covariances.
+
+    Only the rotation enters, so ``pose`` may also be the (..., 3, 3) rotation itself.
+    """
     return transport(cov_body, _rotation_blocks(np.asarray(pose)[..., :3, :3]))
 
 
 def ros_to_body(cov_ros: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """ROS (parent-axes) covariances of (..., 4, 4) poses -> body-frame covariances."""
+    """ROS (parent-axes) covariances of (..., 4, 4) poses (or rotations) -> body frame."""
     rot_t = np.swapaxes(np.asarray(pose)[..., :3, :3], -1, -2)
     return transport(cov_ros, _rotation_blocks(rot_t))
 

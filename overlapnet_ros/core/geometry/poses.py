@@ -5,6 +5,7 @@ Poses are (4, 4) float64 homogeneous matrices ``T_world_sensor``; batches are (N
 """
 
 import numpy as np
+from overlapnet_ros.core.geometry import lie
 
 
 def wrap_deg(angle_deg):
@@ -18,12 +19,7 @@ def relative_pose(pose_current: np.ndarray, pose_reference: np.ndarray) -> np.nd
 
     Both (4, 4) or broadcastable batches (..., 4, 4). Uses the rigid inverse.
     """
-    rot_t = np.swapaxes(pose_current[..., :3, :3], -1, -2)
-    inv = np.zeros(np.broadcast_shapes(pose_current.shape, pose_reference.shape))
-    inv[..., :3, :3] = rot_t
-    inv[..., :3, 3] = -(rot_t @ pose_current[..., :3, 3:4])[..., 0]
-    inv[..., 3, 3] = 1.0
-    return inv @ pose_reference
+    return lie.inverse(pose_current) @ pose_reference
 
 
 def yaw_deg(pose: np.ndarray):
@@ -49,7 +45,7 @@ def rotation_angle_deg(pose: np.ndarray) -> float:
 
 def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple:
     """Return translation (m) and rotation (deg) of ``inv(truth) @ estimate``, (4, 4) poses."""
-    error = np.linalg.inv(truth) @ estimate
+    error = lie.inverse(truth) @ estimate
     return float(np.linalg.norm(error[:3, 3])), rotation_angle_deg(error)
 
 

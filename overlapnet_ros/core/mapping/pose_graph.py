@@ -13,59 +13,22 @@ closed solution.
 Covariances arrive in ROS order (x, y, z, roll, pitch, yaw), expressed in the pose's parent
 frame as in ``geometry_msgs/PoseWithCovariance`` (``t' = t + dt``, ``R' = exp(dphi) R``).
 GTSAM's Pose3 tangent is (rotation, translation) in the pose's own frame, so both the order
-and the frame are converted here.
+and the frame are converted (gtsam_tangent.py, over core/geometry/lie.py). Settings live in
+config.py, the chi-square tests in outliers.py.
 """
 
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Optional
 
 import gtsam
 import numpy as np
 from overlapnet_ros.core.detection.loop_record import check_covariance, check_pose, LoopClosure
-from overlapnet_ros.core.geometry.covariance import Sigmas6
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-from scipy.special import gammaincinv
-
-# Indices of GTSAM's (rx, ry, rz, tx, ty, tz) in ROS's (x, y, z, roll, pitch, yaw).
-_ROS_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
-
-
-class PoseGraphConfig(BaseModel):
-    """Pose-graph settings; sigmas are in ROS order (m, m, m, rad, rad, rad)."""
-
-    model_config = ConfigDict(extra='forbid', frozen=True)
-
-    robust_kernel: Literal['cauchy', 'huber'] = Field(
-        'huber', description='M-estimator on loop factors (cauchy redescends, huber is convex)')
-    robust_kernel_width: float = Field(
-        1.345, gt=0, description='kernel width k, in standard deviations of the loop noise')
-    stamp_tolerance_s: float = Field(
-        0.05, gt=0, description='max |loop stamp - node stamp| for a match, seconds')
-    odometry_covariance: Literal['accumulated', 'increment', 'fixed'] = Field(
-        'accumulated', description='accumulated: pose covariance grows along the trajectory '
-        '(the step covariance is the difference); increment: it is the step covariance; '
-        'fixed: use odometry_sigmas')
-    odometry_sigmas: Sigmas6 = Field(
-        (0.05, 0.05, 0.05, 0.005, 0.005, 0.005),
-        description='step sigmas for fixed mode and for messages with zero covariance')
-    prior_sigmas: Sigmas6 = Field(
-        (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4), description='prior on the first pose')
-    min_sigma: float = Field(
-        1e-4, gt=0, description='floor on covariance eigenvalues (sigma, m or rad)')
-    outlier_rejection: bool = Field(True, description='chi-square gate and residual test')
-    outlier_quantile: float = Field(
-        0.999, gt=0, lt=1, description='chi-square (6 dof) quantile for both loop tests')
-    relinearize_threshold: float = Field(
-        0.01, gt=0, description='iSAM2 relinearises a variable whose update exceeds this')
-    max_pending_loops: int = Field(
-        1000, gt=0, description='loops waiting for their odometry; oldest dropped beyond')
-
-    @field_validator('odometry_sigmas', 'prior_sigmas')
-    @classmethod
-    def _positive(cls, sigmas):
-        if not all(np.isfinite(s) and s > 0 for s in sigmas):
-            raise ValueError(f'sigmas must be positive and finite, got {list(sigmas)}')
-        return sigmas
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.mapping.config import PoseGraphConfig
+from overlapnet_ros.core.mapping.gtsam_tangent import (adjoint, ros_to_tangent_covariance,
+                                                       tangent_to_ros_covariance)
+from overlapnet_ros.core.mapping.outliers import (chain_covariance, chi2_threshold, gate_chi2,
+                                                  Rejection, residual_chi2)
 
 
 @dataclass
@@ -83,41 +46,6 @@ class PoseGraphStats:
     def as_dict(self) -> dict:
         """Return the counters by name."""
         return asdict(self)
-
-
-def ros_to_tangent_covariance(cov_ros: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(6, 6) ROS-order covariance in the parent frame -> GTSAM Pose3 tangent covariance."""
-    rot_t = np.kron(np.eye(2), rotation.T)
-    return rot_t @ cov_ros[np.ix_(_ROS_TO_GTSAM, _ROS_TO_GTSAM)] @ rot_t.T
-
-
-def adjoint(poses: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) poses -> (..., 6, 6) adjoints in GTSAM tangent order (rotation first)."""
-    rot, t = poses[..., :3, :3], poses[..., :3, 3]
-    skew = np.zeros(rot.shape)
-    skew[..., 0, 1], skew[..., 0, 2], skew[..., 1, 2] = -t[..., 2], t[..., 1], -t[..., 0]
-    skew = skew - np.swapaxes(skew, -1, -2)
-    out = np.zeros(poses.shape[:-2] + (6, 6))
-    out[..., :3, :3] = out[..., 3:, 3:] = rot
-    out[..., 3:, :3] = skew @ rot
-    return out
-
-
-def tangent_to_ros_covariance(cov: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """Inverse of ros_to_tangent_covariance."""
-    rot = np.kron(np.eye(2), rotation)
-    out = np.empty((6, 6))
-    out[np.ix_(_ROS_TO_GTSAM, _ROS_TO_GTSAM)] = rot @ cov @ rot.T
-    return out
-
-
-@dataclass
-class Rejection:
-    """A loop found inconsistent: by the gate before entering or by its residual after."""
-
-    record: LoopClosure
-    reason: Literal['gate', 'residual']
-    chi2: float  # the test statistic (6 dof) that exceeded the threshold
 
 
 @dataclass
@@ -140,8 +68,7 @@ class PoseGraph:
         # Check every update: a loop's swap to its robust factor relies on it.
         params.relinearizeSkip = 1
         self._isam = gtsam.ISAM2(params)
-        # The chi-square quantile for 6 dof, without importing all of scipy.stats (~1 s).
-        self.chi2_threshold = float(2.0 * gammaincinv(3.0, self.config.outlier_quantile))
+        self.chi2_threshold = chi2_threshold(self.config.outlier_quantile)
         # Per node, grown by doubling: stamp (s), odometry pose, the running sum of the step
         # covariances moved to the odometry frame (for the gate: the chain covariance between
         # two nodes is a difference of two sums) and the message's covariance in tangent form.
@@ -176,24 +103,23 @@ class PoseGraph:
             raise ValueError(f'odometry stamp {stamp} does not increase')
         body_cov = np.full((6, 6), np.nan)
         if cov is not None and np.any(cov):
-            body_cov = ros_to_tangent_covariance(cov, pose[:3, :3])
+            body_cov = ros_to_tangent_covariance(cov, pose)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if k == 0:
             prior = np.diag(np.square(self.config.prior_sigmas))
             chain_cov = np.zeros((6, 6))
             noise = gtsam.noiseModel.Gaussian.Covariance(
-                ros_to_tangent_covariance(prior, pose[:3, :3]))
+                ros_to_tangent_covariance(prior, pose))
             graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(pose), noise))
             values.insert(0, gtsam.Pose3(pose))
         else:
-            delta = np.linalg.inv(self._odom[k - 1]) @ pose
+            delta = lie.inverse(self._odom[k - 1]) @ pose
             step = gtsam.Pose3(delta)
             step_cov = self._regularise(self._step_covariance(delta, cov, body_cov))
             graph.add(gtsam.BetweenFactorPose3(
                 k - 1, k, step, gtsam.noiseModel.Gaussian.Covariance(step_cov)))
             values.insert(k, self._latest.compose(step))
-            to_odom = adjoint(pose)
-            chain_cov = self._chain_cov[k - 1] + to_odom @ step_cov @ to_odom.T
+            chain_cov = self._chain_cov[k - 1] + lie.transport(step_cov, adjoint(pose))
         if k == len(self._stamps):
             self._stamps, self._odom, self._chain_cov, self._body_cov = (
                 np.concatenate([a, np.zeros_like(a)])
@@ -234,7 +160,7 @@ class PoseGraph:
     def latest_covariance(self) -> np.ndarray:
         """(6, 6) marginal covariance of the newest node, ROS order, parent frame."""
         cov = self._isam.marginalCovariance(self.stats.odometry_nodes - 1)
-        return tangent_to_ros_covariance(cov, self._latest.rotation().matrix())
+        return tangent_to_ros_covariance(cov, self._latest.matrix())
 
     def active_loops(self) -> list[LoopClosure]:
         """Loop records whose factors are in the graph now."""
@@ -249,12 +175,10 @@ class PoseGraph:
         previous = self._body_cov[self.stats.odometry_nodes - 1]
         if mode == 'accumulated' and np.isfinite(body_cov).all() and np.isfinite(previous).all():
             # Right-perturbation propagation: S_k = Ad(delta^-1) S_k-1 Ad(delta^-1)^T + S_step.
-            adj = adjoint(np.linalg.inv(delta))
-            return body_cov - adj @ previous @ adj.T
+            return body_cov - lie.transport(previous, adjoint(lie.inverse(delta)))
         if mode == 'increment' and cov is not None and np.any(cov):
-            return ros_to_tangent_covariance(cov, delta[:3, :3])
-        return ros_to_tangent_covariance(
-            np.diag(np.square(self.config.odometry_sigmas)), delta[:3, :3])
+            return ros_to_tangent_covariance(cov, delta)
+        return ros_to_tangent_covariance(np.diag(np.square(self.config.odometry_sigmas)), delta)
 
     def _refresh(self):
         self._latest = self._isam.calculateEstimatePose3(self.stats.odometry_nodes - 1)
@@ -297,7 +221,7 @@ class PoseGraph:
 
     def _insert_loop(self, record, match, query):
         measured = gtsam.Pose3(record.pose)
-        cov = self._regularise(ros_to_tangent_covariance(record.cov, record.pose[:3, :3]))
+        cov = self._regularise(ros_to_tangent_covariance(record.cov, record.pose))
         loop = _Loop(record, match, query, measured, cov, np.linalg.inv(cov))
         if self.config.outlier_rejection:
             score = self._gate_chi2(loop)
@@ -352,30 +276,18 @@ class PoseGraph:
         return est_m, est_q, loop.measured.localCoordinates(est_m.between(est_q))
 
     def _gate_chi2(self, loop):
-        """
-        Chi-square of the innovation against loop noise + odometry-chain covariance.
-
-        The chain covariance ignores the other loops on purpose: it asks only whether the
-        loop is possible given odometry drift, so an earlier wrong loop cannot shut out the
-        true ones; consistency among loops is the residual test's job.
-        """
+        """Chi-square of the innovation against loop noise + odometry-chain covariance."""
         _, _, err = self._innovation(loop)
-        lo, hi = sorted((loop.match, loop.query))
-        # Step i perturbs the end of the chain through Ad(inv(T_hi) T_i) = Ad(inv(T_hi)) Ad(T_i)
-        # (T from odometry), so the sum over steps lo+1..hi is one difference of running sums.
-        to_hi = adjoint(np.linalg.inv(self._odom[hi]))
-        cov = to_hi @ (self._chain_cov[hi] - self._chain_cov[lo]) @ to_hi.T
-        if loop.query == lo:  # the loop's pose is the inverse of the chain's
-            adj_chain = adjoint(np.linalg.inv(self._odom[lo]) @ self._odom[hi])
-            cov = adj_chain @ cov @ adj_chain.T
-        return float(err @ np.linalg.solve(cov + loop.cov, err))
+        n = self.stats.odometry_nodes
+        chain = chain_covariance(self._odom[:n], self._chain_cov[:n], loop.match, loop.query)
+        return gate_chi2(err, chain, loop.cov)
 
     def _prune(self):
         """Remove the loop with the worst residual chi-square while it exceeds the threshold."""
         relinearised = False
         while self._loops:
-            scores = {index: float(err @ loop.information @ err) for index, loop in
-                      self._loops.items() for err in [self._innovation(loop)[2]]}
+            scores = {index: residual_chi2(self._innovation(loop)[2], loop.information)
+                      for index, loop in self._loops.items()}
             worst = max(scores, key=scores.get)
             if scores[worst] <= self.chi2_threshold:
                 return

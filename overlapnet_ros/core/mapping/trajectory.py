@@ -9,6 +9,7 @@ Our own implementation (evo is GPL).
 from pathlib import Path
 
 import numpy as np
+from overlapnet_ros.core.geometry import lie
 from scipy.spatial.transform import Rotation
 
 
@@ -63,9 +64,9 @@ def rpe(poses: np.ndarray, reference: np.ndarray, delta: int = 1):
     """
     if not 0 < delta < len(poses):
         raise ValueError(f'delta must be in [1, {len(poses) - 1}], got {delta}')
-    rel_est = np.linalg.inv(poses[:-delta]) @ poses[delta:]
-    rel_ref = np.linalg.inv(reference[:-delta]) @ reference[delta:]
-    err = np.linalg.inv(rel_ref) @ rel_est
+    rel_est = lie.inverse(poses[:-delta]) @ poses[delta:]
+    rel_ref = lie.inverse(reference[:-delta]) @ reference[delta:]
+    err = lie.inverse(rel_ref) @ rel_est
     trans = np.sqrt((err[:, :3, 3] ** 2).sum(1).mean())
     angles = Rotation.from_matrix(err[:, :3, :3]).magnitude()
     return float(trans), float(np.degrees(np.sqrt((angles ** 2).mean())))
