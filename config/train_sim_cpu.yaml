@@ -1,20 +1,22 @@
 # The config that trained the shipped default model (overlapnet_ros/models/MODEL_CARD.md) on
-# the built-in simulator, on the 2-core CPU:
-#   overlapnet train --data sim:1 sim:2 sim:3 --val sim:4 --out runs/sim_default \
-#       --config config/train_sim_cpu.yaml --max-minutes 45
-# Only the keys that differ from config/train.yaml are given.
+# the built-in simulator, on the 2-core CPU (the command is in the model card). Only the
+# keys that differ from config/train.yaml are given.
 
 data:
+  train: [sim:1, sim:2, sim:3, sim:dense:21, sim:dense:22, sim:suburb:31, sim:suburb:32,
+          sim:open:41, sim:open:42]
+  val: [sim:4, sim:suburb:33]
   sampling:
-    max_candidates: 4000  # ground truth for 4000 near pairs per drive (~1-2 min each)
-    pairs_per_bin: 300    # ~2,200 balanced pairs per drive
-  val_max_pairs: 300      # ~4 s of validation per epoch on the CPU
-  augment:
-    max_roll_deg: 10      # the yaw head cannot follow large rolls (see training/dataset.py)
+    max_candidates: 3000  # ground truth for 3000 near pairs per drive, half of them revisits
+    pairs_per_bin: 300
+  val_max_pairs: 400      # pair validation; the retrieval protocol runs on both drives too
 
 optim:
-  warmup_steps: 50        # avoid the large first Adam steps of the overlap head
-  steps_per_epoch: 100    # validate and checkpoint every 800 pairs (~90 s)
+  lr: 0.0002
+  lr_decay: 0.9           # per epoch of 500 steps
+  warmup_steps: 200
+  steps_per_epoch: 500    # validate (pairs + retrieval) and checkpoint every 4,000 pairs
+  grad_clip: 5.0
 
 runtime:
-  checkpoint_every_steps: 25
+  checkpoint_every_steps: 100

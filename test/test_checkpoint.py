@@ -135,9 +135,34 @@ def test_shapes_that_do_not_match_the_config(tmp_path, checkpoint):
 def test_missing_and_unexpected_keys(tmp_path, checkpoint):
     payload = read_checkpoint(checkpoint)
     state = dict(payload['state_dict'])
-    state.pop('delta_head.dense.bias')
+    state.pop('circular_heads.overlap_head.out.bias')
     state['delta_head.extra.weight'] = torch.zeros(3)
     torch.save({**payload, 'state_dict': state}, tmp_path / 'keys.pt')
-    with pytest.raises(ValueError, match=r"keys.pt: .*missing keys \['delta_head.dense.bias'\]"
+    with pytest.raises(ValueError, match=r'keys.pt: .*missing keys '
+                                         r"\['circular_heads.overlap_head.out.bias'\]"
                                          r".*unexpected keys \['delta_head.extra.weight'\]"):
         load_checkpoint(tmp_path / 'keys.pt')
+
+
+def test_architecture_is_recorded_and_a_mismatch_is_named(tmp_path, model):
+    paper = OverlapNet(ModelConfig(architecture='paper'))
+    path = save_checkpoint(tmp_path / 'paper.pt', paper)
+    assert read_checkpoint(path)['config']['architecture'] == 'paper'
+    assert load_checkpoint(path).config.architecture == 'paper'
+    # paper weights under a circular config: the error names both architectures' keys
+    payload = read_checkpoint(path)
+    payload['config'] = ModelConfig().model_dump(mode='json')
+    torch.save(payload, tmp_path / 'swapped.pt')
+    with pytest.raises(ValueError, match=r'swapped.pt: weights do not match the circular '
+                                         r'model.*missing keys \[.circular_heads'):
+        load_checkpoint(tmp_path / 'swapped.pt')
+
+
+def test_version_1_files_hold_the_paper_network(tmp_path):
+    """Checkpoints written before the architecture field (version 1) load as the paper's."""
+    paper = OverlapNet(ModelConfig(architecture='paper'))
+    config = paper.config.model_dump(mode='json')
+    del config['architecture']
+    torch.save({'state_dict': paper.state_dict(), 'config': config, 'version': 1},
+               tmp_path / 'v1.pt')
+    assert load_checkpoint(tmp_path / 'v1.pt').config.architecture == 'paper'

@@ -88,3 +88,10 @@ def test_yaw_sign_and_wrapping():
     assert relative_yaw_deg(yaw_pose(10), yaw_pose(30)) == pytest.approx(20.0)
     assert relative_yaw_deg(yaw_pose(170), yaw_pose(-170)) == pytest.approx(20.0)
     assert wrap_deg(180.0) == -180.0 and wrap_deg(-190.0) == pytest.approx(170.0)
+
+
+def test_no_pairs_is_an_empty_result_in_every_mode(kitti):
+    for workers in (1, 2):
+        out = sequence_pair_overlaps(kitti, kitti.poses, np.zeros((0, 2), np.int64),
+                                     workers=workers)
+        assert out.shape == (0,)

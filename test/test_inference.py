@@ -8,8 +8,9 @@ from overlapnet_ros.core.geometry.poses import wrap_deg
 from overlapnet_ros.core.images.channels import scan_input
 from overlapnet_ros.core.network.checkpoint import default_weights_path, save_checkpoint
 from overlapnet_ros.core.network.inference import FastOverlapNet
-from overlapnet_ros.core.network.model import delta_layer, ModelConfig, OverlapNet
-from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
+from overlapnet_ros.core.network.paper import delta_layer
+from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
 from overlapnet_ros.data.scan_files import read_scan
 import pytest
 import torch
@@ -18,6 +19,7 @@ import torch
 CALIBRATION = [(0, j) for j in (1, 3, 5, 7, 9)] + [(0, 10), (5, 15), (9, 2)]
 CALIBRATION_LOGITS = [3 - 0.7 * j for j in (1, 3, 5, 7, 9)] + [3.0, 3.0, -3.0]
 HELD_OUT = [(i, j) for i in (1, 8, 13, 18) for j in (4, 11, 16)]
+PAPER = ModelConfig(architecture='paper')
 
 
 def _conv3_output(model, left, right):
@@ -56,7 +58,7 @@ def images(kitti_dir):
 def fitted(images):
     """Build a seeded model with a fitted dense layer; its features and reference outputs."""
     torch.manual_seed(0)
-    model = OverlapNet().eval()
+    model = OverlapNet(PAPER).eval()
     with torch.no_grad():
         features = model.embed(images)
         fit_dense_layer(model, features)
@@ -85,18 +87,23 @@ def test_fast_path_overlaps_match_the_reference_within_0_01(fitted, fast_outputs
     np.testing.assert_allclose(overlap, reference, atol=0.01)
 
 
-def test_fast_path_yaw_matches_the_reference(fitted, fast_outputs):
+def test_fast_path_yaw_matches_the_reference(fitted, fast_outputs, images):
+    """
+    The bf16 fast path's yaw is the reference's wherever the reference has a peak.
+
+    bfloat16 keeps 3 significant digits, so where an untrained correlation is flat (its two
+    best bins within 0.5 % of the score range) the argmax may move; everywhere else the bin
+    must be the same. The float32 fast path agrees on every pair (next test).
+    """
     scores = fitted[3]
-    error = np.abs(wrap_deg(fast_outputs[1] - yaw_bin_to_deg(scores.argmax(-1))))
-    print(f'yaw: {(error == 0).sum()} of {len(error)} pairs identical, max error {error.max()}')
-    assert (error == 0).mean() >= 0.75
-    # where they differ, the reference peak is flat (untrained): the fast bin must score
-    # within 1 % of the reference's score range below the reference maximum
-    fast_bins = yaw_deg_to_bin(fast_outputs[1])
-    chosen = scores[np.arange(len(scores)), fast_bins]
-    margin = (scores.max(-1) - chosen) / (scores.max(-1) - scores.min(-1))
-    print(f'largest relative score gap of a fast yaw bin: {margin.max():.5f}')
-    assert margin.max() < 0.01
+    reference = yaw_bin_to_deg(scores.argmax(-1))
+    ordered = np.sort(scores, axis=-1)
+    peaked = (ordered[:, -1] - ordered[:, -2]) > 0.005 * (ordered[:, -1] - ordered[:, 0])
+    assert peaked.sum() >= len(HELD_OUT) // 2  # the check covers most pairs
+    error = np.abs(wrap_deg(fast_outputs[1] - reference))
+    print(f'yaw: {(error == 0).sum()} of {len(error)} pairs identical, '
+          f'{peaked.sum()} with a peak')
+    np.testing.assert_array_equal(error[peaked], 0.0)
 
 
 def test_float32_fast_path_is_the_reference_function(fitted):
@@ -108,8 +115,12 @@ def test_float32_fast_path_is_the_reference_function(fitted):
     left = features[[a for a, _ in HELD_OUT[:4]]]
     right = features[[b for _, b in HELD_OUT[:4]]]
     with torch.no_grad():
-        scores = model.correlation_head(left[:1], right)
+        scores = model.correlation_head(left[:1].expand(4, -1, -1), right)
     torch.testing.assert_close(fast.yaw_scores(left[0], right), scores, rtol=1e-5, atol=1e-3)
+    reference = yaw_bin_to_deg(fitted[3].argmax(-1))
+    yaws = np.array([fast.overlap_and_yaw(features[a], features[[b]])[1][0]
+                     for a, b in HELD_OUT])
+    np.testing.assert_array_equal(yaws, reference)  # float32: the same bins, every pair
 
 
 def test_batched_candidates_equal_one_at_a_time(fitted):

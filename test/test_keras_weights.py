@@ -7,7 +7,8 @@ from overlapnet_ros.cli import main as cli_main
 from overlapnet_ros.core.images.channels import scan_input
 from overlapnet_ros.core.network.checkpoint import load_checkpoint
 from overlapnet_ros.core.network.keras_weights import convert_keras
-from overlapnet_ros.core.network.model import LEG_LAYERS, ModelConfig
+from overlapnet_ros.core.network.model import ModelConfig
+from overlapnet_ros.core.network.paper import LEG_LAYERS
 from overlapnet_ros.data.scan_files import read_scan
 import pytest
 import torch

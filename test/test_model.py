@@ -1,12 +1,12 @@
-"""The OverlapNet modules: Table I shapes, parameter count, heads, yaw convention, input."""
+"""The paper network (Table I shapes, parameter count, heads), the yaw convention, the input."""
 
 import numpy as np
 from overlapnet_ros.core.geometry.poses import relative_yaw_deg, wrap_deg
 from overlapnet_ros.core.images.channels import (pixel_owner, scan_input, semantic_image,
                                                  SemanticPCA)
 from overlapnet_ros.core.images.projection import project, ProjectionConfig
-from overlapnet_ros.core.network.model import (CorrelationHead, delta_layer, DeltaHead, Leg,
-                                               ModelConfig, OverlapNet)
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
+from overlapnet_ros.core.network.paper import CorrelationHead, delta_layer, DeltaHead, Leg
 from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
 import pytest
 import torch
@@ -15,6 +15,7 @@ import torch
 TABLE_I_LEG = [(30, 443, 16), (14, 429, 32), (6, 415, 64), (2, 404, 64), (1, 396, 128),
                (1, 388, 128), (1, 380, 128), (1, 372, 128), (1, 366, 128), (1, 362, 128),
                (1, 360, 128)]
+PAPER = ModelConfig(architecture='paper')
 
 
 @pytest.fixture(scope='module')
@@ -88,7 +89,7 @@ def test_blocked_delta_head_is_the_same_function_with_the_same_gradients():
 
 def test_blocked_path_trains_under_bfloat16_autocast(kitti_input):
     torch.manual_seed(6)
-    model = OverlapNet()
+    model = OverlapNet(PAPER)
     optimiser = torch.optim.SGD(model.parameters(), lr=1e-3)
     with torch.autocast('cpu', dtype=torch.bfloat16):
         overlap, logits = model(kitti_input, torch.roll(kitti_input, 50, dims=-1), blocked=True)
@@ -116,7 +117,7 @@ def test_correlation_head_is_cyclic_correlation_of_left_with_right():
 
 def test_full_forward_equals_legs_plus_heads(kitti_input):
     torch.manual_seed(4)
-    model = OverlapNet().eval()
+    model = OverlapNet(PAPER).eval()
     other = torch.roll(kitti_input, 100, dims=-1)
     with torch.no_grad():
         overlap, logits = model(kitti_input, other)
@@ -195,15 +196,22 @@ def test_yaw_bins_follow_the_authors_convention_and_round_trip():
 
 def test_model_config_channels_and_validation():
     assert ModelConfig().in_channels == 4
-    assert ModelConfig().feature_width == 360
+    assert ModelConfig().architecture == 'circular'
+    assert ModelConfig().feature_width == 450 and ModelConfig().yaw_bin_deg == 0.8
+    assert PAPER.feature_width == 360 and PAPER.yaw_bin_deg == 1.0
     full = ModelConfig(channels=('range', 'normal', 'semantic', 'intensity'))
     assert full.in_channels == 8
     with pytest.raises(ValueError, match='repeat'):
         ModelConfig(channels=('range', 'range'))
     with pytest.raises(ValueError):
         ModelConfig(channels=('depth',))
-    with pytest.raises(ValueError, match='leg output'):
-        ModelConfig(height=32)
+    for architecture in ('paper', 'circular'):
+        with pytest.raises(ValueError, match='leg output'):
+            ModelConfig(architecture=architecture, height=32)
+    with pytest.raises(ValueError, match='even width'):
+        ModelConfig(width=901)
+    with pytest.raises(ValueError):
+        ModelConfig(architecture='resnet')
     assert ModelConfig.model_validate(full.model_dump(mode='json')) == full
 
 

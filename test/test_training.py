@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 from overlapnet_ros.cli import main
-from overlapnet_ros.core.geometry.poses import relative_yaw_deg
+from overlapnet_ros.core.geometry.poses import relative_yaw_deg, wrap_deg
 from overlapnet_ros.core.images.channels import scan_input
 from overlapnet_ros.core.network.checkpoint import load_checkpoint, read_checkpoint
 from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
@@ -17,10 +17,11 @@ from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg, yaw_deg_to_bin
 from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
 from overlapnet_ros.training.config import load_config, TrainConfig
-from overlapnet_ros.training.dataset import (AugmentConfig, PairDataset, PairSampler, turn_sensor,
+from overlapnet_ros.training.dataset import (add_sensor_effects, AugmentConfig, PairDataset,
+                                             PairSampler, SensorAugmentConfig, turn_sensor,
                                              turned_yaw_deg)
-from overlapnet_ros.training.losses import (combined_loss, LossConfig, overlap_loss, yaw_loss,
-                                            yaw_targets)
+from overlapnet_ros.training.losses import (combined_loss, LossConfig, overlap_loss,
+                                            weighted_overlap_loss, yaw_loss, yaw_targets)
 from overlapnet_ros.training.metrics import f1_max, pr_auc, validation_metrics
 from overlapnet_ros.training.pairs import PairSamplingConfig, prepare_sequence
 from overlapnet_ros.training.step import PairForward, train_step
@@ -61,11 +62,27 @@ def sim_prepared(tmp_path_factory):
 # --- losses ---------------------------------------------------------------------------
 
 
-def test_overlap_loss_is_eq_8():
+def test_overlap_losses_paper_eq_8_and_bce():
     predicted, target = torch.tensor([0.5, 0.9, 0.3]), torch.tensor([0.5, 0.1, 0.4])
-    expected = np.mean([_sigmoid(24 * (err + 0.25) - 12) for err in (0.0, 0.8, 0.1)])
-    assert overlap_loss(predicted, target).item() == pytest.approx(expected, rel=1e-6)
-    assert expected == pytest.approx((0.0024726 + 0.9999982 + 0.0265969) / 3, abs=1e-6)
+    eq8 = [_sigmoid(24 * (err + 0.25) - 12) for err in (0.0, 0.8, 0.1)]
+    assert overlap_loss(predicted, target).item() == pytest.approx(np.mean(eq8), rel=1e-6)
+    paper = LossConfig(overlap_loss='paper')
+    assert weighted_overlap_loss(predicted, target, None, paper).item() == pytest.approx(
+        np.mean(eq8), rel=1e-6)
+    bce = [-(o * math.log(p) + (1 - o) * math.log(1 - p))
+           for p, o in ((0.5, 0.5), (0.9, 0.1), (0.3, 0.4))]
+    weight = torch.tensor([1.0, 2.0, 0.0])
+    assert weighted_overlap_loss(predicted, target, weight).item() == pytest.approx(
+        (bce[0] + 2 * bce[1]) / 3, rel=1e-5)
+    # why bce is the default: eq. 8 stops correcting a confident false positive
+    for name, config in (('paper', paper), ('bce', LossConfig())):
+        p = torch.tensor([0.85], requires_grad=True)
+        weighted_overlap_loss(p, torch.tensor([0.0]), None, config).backward()
+        print(name, 'gradient at a 0.85 false positive', float(p.grad))
+        if name == 'paper':
+            assert float(p.grad) < 1e-3
+        else:
+            assert float(p.grad) > 1.0
 
 
 def test_yaw_loss_raw_and_standardized_by_hand():
@@ -78,13 +95,20 @@ def test_yaw_loss_raw_and_standardized_by_hand():
     def bce(x, positive, weight=3.0):  # pos_weight N - 1 = 3
         return -weight * math.log(_sigmoid(x)) if positive else -math.log(1 - _sigmoid(x))
 
+    one_hot = {'yaw_label_sigma_deg': 0.0}
     raw = np.mean([bce(x, i == 2) for i, x in enumerate([2.0, 0.0, -1.0, 1.0])])
-    got = yaw_loss(logits, yaw, overlap, LossConfig(yaw_logits='raw')).item()
+    got = yaw_loss(logits, yaw, overlap, LossConfig(yaw_loss='bce', yaw_logits='raw',
+                                                    **one_hot)).item()
     assert got == pytest.approx(raw, rel=1e-6)
     x = np.array([2.0, 0.0, -1.0, 1.0])
     z = (x - x.mean()) / x.std(ddof=1) - 3.0
     standardized = np.mean([bce(v, i == 2) for i, v in enumerate(z)])
-    assert yaw_loss(logits, yaw, overlap).item() == pytest.approx(standardized, rel=1e-5)
+    assert yaw_loss(logits, yaw, overlap, LossConfig(yaw_loss='bce', **one_hot)).item() == \
+        pytest.approx(standardized, rel=1e-5)
+    # softmax (default): cross entropy against the normalised wrapped Gaussian of 1 degree
+    # (bins 90 degrees apart here, so all but bin 2 get exp(-0.5 * 90^2) = 0)
+    log_softmax = x - math.log(np.exp(x).sum())
+    assert yaw_loss(logits, yaw, overlap).item() == pytest.approx(-log_softmax[2], rel=1e-5)
 
 
 def test_combined_loss_weights_and_no_loop_batch():
@@ -162,14 +186,16 @@ def test_turned_reference_is_the_image_of_a_turned_sensor(kitti_dir, columns):
 
 def test_dataset_augmentation_label_follows_the_image(kitti_prepared):
     plain = PairDataset([kitti_prepared])
-    augmented = PairDataset([kitti_prepared], augment=AugmentConfig(), seed=3)
+    rolls_only = AugmentConfig(sensor=None)
+    augmented = PairDataset([kitti_prepared], augment=rolls_only, seed=3)
     inputs = np.load(kitti_prepared / 'inputs.npy')
     shifts = []
     for index in range(len(plain)):
         item = augmented[index]
         delta = float(item['yaw_deg'] - plain.yaw_deg[index])
         columns = int(round(((delta + 180) % 360 - 180) * 900 / 360))
-        assert columns % 5 == 0
+        assert turned_yaw_deg(plain.yaw_deg[index], columns, 900) == pytest.approx(
+            float(item['yaw_deg']), abs=1e-4)  # a whole number of columns
         current, reference = plain.pairs[index]
         assert torch.equal(item['left'], torch.from_numpy(inputs[current].astype(np.float32)))
         np.testing.assert_allclose(item['right'].numpy(),
@@ -179,25 +205,55 @@ def test_dataset_augmentation_label_follows_the_image(kitti_prepared):
     assert len(set(shifts)) > 6  # random per pair
     assert torch.equal(augmented[0]['right'], augmented[0]['right'])  # fixed within an epoch
     augmented.set_epoch(1)
-    assert augmented[0]['yaw_deg'] != PairDataset([kitti_prepared], augment=AugmentConfig(),
+    assert augmented[0]['yaw_deg'] != PairDataset([kitti_prepared], augment=rolls_only,
                                                   seed=3)[0]['yaw_deg']
+    # rolls are drawn over the whole circle
+    many = PairDataset([kitti_prepared] * 20, augment=rolls_only, seed=4)
+    turns = [wrap_deg(float(many[i]['yaw_deg'] - many.yaw_deg[i])) for i in range(len(many))]
+    assert min(turns) < -150 and max(turns) > 150
+
+
+def test_sensor_effects_empty_beams_and_sectors_and_add_noise(kitti_prepared):
+    image = np.load(kitti_prepared / 'inputs.npy')[0].astype(np.float32)
+    valid = image[0] > 0
+    every = SensorAugmentConfig(range_noise_m=0.05, dead_beams_probability=1.0,
+                                max_dead_beams=3, sector_probability=1.0, max_sector_deg=90,
+                                max_pixel_dropout=0.0)
+    out = add_sensor_effects(image, every, np.random.default_rng(0))
+    emptied = valid & (out[0] < 0)
+    assert (out[:, emptied] == -1).all()  # every plane empty where a return was dropped
+    dead_rows = np.flatnonzero((out[0] < 0).all(axis=1) & valid.any(axis=1))
+    assert 1 <= len(dead_rows) <= 3
+    dead_columns = (out[0] < 0).all(axis=0) & valid.any(axis=0)
+    assert 0 < dead_columns.sum() <= 225  # one sector of at most 90 degrees
+    kept = valid & (out[0] > 0)
+    noise = out[0][kept] - image[0][kept]
+    assert abs(noise.std() - 0.05) < 0.005 and abs(noise.mean()) < 0.005
+    assert not (out[0] > 0)[~valid].any()  # no return appears where there was none
+    none = SensorAugmentConfig(range_noise_m=0, dead_beams_probability=0, sector_probability=0,
+                               max_pixel_dropout=0)
+    np.testing.assert_array_equal(add_sensor_effects(image, none, np.random.default_rng(0)),
+                                  image)
 
 
 def test_correlation_head_moves_with_the_label(kitti_scan):
     """Sign check end to end: turning the reference moves the model's yaw with the label."""
-    torch.manual_seed(0)
-    model = OverlapNet().eval()
     image = scan_input(kitti_scan, ModelConfig())
-    for columns in (25, 50, -50):
-        turned = turn_sensor(image, columns, 1)
-        with torch.no_grad():
-            features = model.embed(torch.from_numpy(np.stack([image, turned])))
-            scores = model.correlation_head(features[:1], features[1:])
-        predicted = float(yaw_bin_to_deg(scores.argmax(-1).numpy())[0])
-        label = float(turned_yaw_deg(0.0, columns, 900))
-        # a feature column is 2 input columns (0.8 deg), so an untrained leg reads 1.25 x
-        assert np.sign(predicted) == np.sign(label)
-        assert abs(label) <= abs(predicted) <= 1.3 * abs(label)
+    for architecture in ('paper', 'circular'):
+        torch.manual_seed(0)
+        model = OverlapNet(ModelConfig(architecture=architecture)).eval()
+        for columns in (25, 50, -50, 300, -449):
+            turned = turn_sensor(image, columns, 1)
+            with torch.no_grad():
+                features = model.embed(torch.from_numpy(np.stack([image, turned])))
+                _, logits = model.heads(features[:1], features[1:])
+            predicted = float(model.yaw_deg(logits)[0])
+            label = float(turned_yaw_deg(0.0, columns, 900))
+            if architecture == 'circular':  # even columns: an exact roll of the features
+                assert abs(wrap_deg(predicted - label)) <= (0.05 if columns % 2 == 0 else 0.8)
+            elif abs(columns) <= 50:  # the paper leg reads 1.25 x before training
+                assert np.sign(predicted) == np.sign(label)
+                assert abs(label) <= abs(predicted) <= 1.3 * abs(label)
 
 
 def test_sampler_shards_caps_and_skips(kitti_prepared):
@@ -238,12 +294,26 @@ def _two_pair_setup(kitti_prepared):
 
 
 def test_overfits_a_fixed_batch(kitti_prepared):
-    """20 steps on 2 real pairs (bf16, blocked delta head): the loss falls several-fold."""
+    """30 steps on 2 real pairs (bf16 leg): overlaps reach the labels, the yaw loss falls."""
     model, forward, optimizer, batch = _two_pair_setup(kitti_prepared)
-    losses = [train_step(forward, optimizer, batch, LossConfig(), torch.device('cpu'))[0]
-              for _ in range(20)]
-    print('overfit losses', np.round(losses, 3).tolist())
-    assert np.mean(losses[-3:]) < 0.4 * losses[0]
+    config = LossConfig()
+
+    def errors():
+        with torch.no_grad():
+            overlap, _ = forward(batch['left'], batch['right'])
+        return (overlap - batch['overlap']).abs().max().item()
+
+    first_error = errors()
+    parts = [train_step(forward, optimizer, batch, config, torch.device('cpu'))[1]
+             for _ in range(30)]
+    print('overfit: overlap error', first_error, '->', errors(),
+          'yaw loss', parts[0]['yaw'], '->', parts[-1]['yaw'])
+    assert errors() < min(0.1, 0.35 * first_error)
+    # the yaw loss falls to its floor: the entropy of the Gaussian labels (the KL part -> 0)
+    targets = yaw_targets(batch['yaw_deg'].numpy(), 450, config.yaw_label_sigma_deg)
+    targets /= targets.sum(axis=1, keepdims=True)
+    floor = float(-(targets * np.log(np.maximum(targets, 1e-30))).sum(axis=1).mean())
+    assert parts[-1]['yaw'] - floor < 0.25 * (parts[0]['yaw'] - floor)
 
 
 def test_a_non_finite_batch_leaves_the_weights_alone(kitti_prepared):
@@ -254,7 +324,8 @@ def test_a_non_finite_batch_leaves_the_weights_alone(kitti_prepared):
     poisoned['left'][0, 0, 10, 10] = float('nan')
     loss, parts = train_step(forward, optimizer, poisoned, LossConfig(), torch.device('cpu'))
     assert not np.isfinite(loss) and parts['skipped']
-    hook = model.delta_head.dense.weight.register_hook(lambda grad: grad * float('inf'))
+    out = model.circular_heads.overlap_head.out
+    hook = out.weight.register_hook(lambda grad: grad * float('inf'))
     loss, parts = train_step(forward, optimizer, batch, LossConfig(), torch.device('cpu'))
     assert np.isfinite(loss) and parts['skipped']
     for key, value in model.state_dict().items():
@@ -262,7 +333,8 @@ def test_a_non_finite_batch_leaves_the_weights_alone(kitti_prepared):
     hook.remove()
     loss, parts = train_step(forward, optimizer, batch, LossConfig(), torch.device('cpu'))
     assert not parts['skipped']
-    assert not torch.equal(model.delta_head.dense.weight, before['delta_head.dense.weight'])
+    key = 'circular_heads.overlap_head.out.weight'
+    assert not torch.equal(out.weight, before[key])
 
 
 def _run_args(run_dir, kitti_dir, val_dir, config, steps):
@@ -336,7 +408,8 @@ def test_ddp_two_processes_gloo(kitti_prepared, sim_prepared, tmp_path):
     assert all(torch.equal(saved[k], ranks[0][k]) for k in saved)
     torch.manual_seed(0)
     initial = OverlapNet().state_dict()
-    assert not torch.equal(saved['delta_head.dense.weight'], initial['delta_head.dense.weight'])
+    key = 'circular_heads.overlap_head.out.weight'
+    assert not torch.equal(saved[key], initial[key])
     records = (run / 'metrics.jsonl').read_text().splitlines()
     assert len(records) == 1 and json.loads(records[0])['step'] == 2  # rank 0 writes alone
 
@@ -360,3 +433,44 @@ def test_benchmark_training_step(blocked):
     print(f'training step, 8 pairs, bf16, blocked={blocked}: median '
           f'{np.median(times[2:]):.2f} s, min {min(times[2:]):.2f} s '
           f'(all: {np.round(times, 2).tolist()}), {torch.get_num_threads()} threads')
+
+
+def test_inbatch_negatives_are_the_cross_pairs_known_not_to_overlap():
+    from overlapnet_ros.training.step import inbatch_negatives
+    sequence = torch.tensor([0, 0, 1, 0])
+    nan = float('nan')
+    positions = torch.tensor([[[0.0, 0, 0], [5.0, 0, 0]],       # pair 0 near the origin
+                              [[200.0, 0, 0], [210.0, 0, 0]],   # pair 1, 200 m away
+                              [[0.0, 0, 0], [0.0, 0, 0]],       # pair 2, another town
+                              [[nan, nan, nan], [nan, nan, nan]]])  # pair 3, unknown poses
+    pairs = {tuple(p) for p in inbatch_negatives(sequence, positions, 150.0).tolist()}
+    # (i, j): current scan of pair i with the reference scan of pair j
+    assert pairs == {(0, 1), (1, 0), (0, 2), (2, 0), (1, 2), (2, 1), (2, 3), (3, 2)}
+
+
+def test_retrieval_validation_scores_the_best_candidate_per_query(tmp_path, kitti_prepared):
+    """An oracle-like model (identical scans overlap) answers every query with a true loop."""
+    from overlapnet_ros.training.retrieval import retrieval_database, retrieval_metrics
+    from overlapnet_ros.training.retrieval import RetrievalConfig
+    inputs = np.load(kitti_prepared / 'inputs.npy')
+    poses = np.load(kitti_prepared / 'poses.npy')
+    drive = np.concatenate([inputs, inputs])  # the 10 scans driven twice
+    drive_poses = np.concatenate([poses, poses])
+    config = RetrievalConfig(query_stride=1, exclude_recent=9, max_candidates=50)
+    queries, databases = retrieval_database(len(drive), config)
+    assert queries.tolist() == list(range(10, 20))
+    assert [len(d) for d in databases] == list(range(1, 11))
+    # ground truth: a query overlaps (0.9) only with its own first pass
+    pairs = np.array([(q, j) for q, d in zip(queries, databases) for j in d])
+    overlap = np.where(pairs[:, 1] == pairs[:, 0] - 10, 0.9, 0.0)
+    truth = {'pairs': pairs, 'overlap': overlap, 'config': np.array(config.model_dump_json())}
+    torch.manual_seed(0)
+    model = OverlapNet().eval()
+    metrics = retrieval_metrics(model, drive, drive_poses, truth)
+    assert metrics['retrieval_queries_with_loop'] == 10
+    # the untrained circular network still finds identical scans (aligned features are equal)
+    assert metrics['retrieval_recall_at_1'] == 1.0 and metrics['retrieval_auc'] == 1.0
+    assert metrics['retrieval_yaw_error_mean_deg'] < 0.5
+    shuffled = dict(truth, overlap=np.where(pairs[:, 1] == 0, 0.9, 0.0))
+    worse = retrieval_metrics(model, drive, drive_poses, shuffled)
+    assert worse['retrieval_recall_at_1'] < 0.5

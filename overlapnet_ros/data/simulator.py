@@ -31,6 +31,28 @@ class SimulatorConfig(BaseModel):
     raycast_threads: int = Field(2, ge=1, description='threads per scan (not the data)')
 
 
+SIM_PREFIX = 'sim:'  # a sequence argument sim:[ENV:]SEED[:SCANS] names a simulated drive
+
+
+def parse_simulator_spec(spec: str, n_scans: int | None = None) -> SimulatorConfig:
+    """
+    Parse ``sim:[ENV:]SEED[:SCANS]`` into a SimulatorConfig; raise ValueError if malformed.
+
+    ENV: an environment of ``data.environments`` (default ``town``), e.g. ``sim:suburb:12``.
+    n_scans, when given, overrides SCANS (a command line's ``--scans``).
+    """
+    from overlapnet_ros.data.environments import environment_parts, ENVIRONMENTS
+    parts = spec[len(SIM_PREFIX):].split(':') if spec.startswith(SIM_PREFIX) else []
+    environment = parts.pop(0) if parts and parts[0] in ENVIRONMENTS else 'town'
+    if not 1 <= len(parts) <= 2 or not all(p.isdigit() for p in parts):
+        raise ValueError(f'{spec!r}: a simulated sequence is sim:[ENV:]SEED[:SCANS], ENV one '
+                         f'of {sorted(ENVIRONMENTS)}')
+    scans = n_scans or (int(parts[1]) if len(parts) == 2 else None)
+    town, route, lidar = environment_parts(environment)
+    return SimulatorConfig(seed=int(parts[0]), n_scans=scans, town=town, route=route,
+                           lidar=lidar)
+
+
 class SimulatedSequence:
     """A lazily ray-cast drive through a seeded synthetic town (dataset contract)."""
 

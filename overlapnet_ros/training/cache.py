@@ -14,28 +14,16 @@ import json
 from pathlib import Path
 
 from overlapnet_ros.core.images.projection import ProjectionConfig
+from overlapnet_ros.data.simulator import parse_simulator_spec, SIM_PREFIX
 from overlapnet_ros.training.dataset import is_prepared
 from overlapnet_ros.training.pairs import PairSamplingConfig, prepare_sequence
-
-
-SIM_PREFIX = 'sim:'
-
-
-def simulator_spec(spec: str):
-    """Parse ``sim:SEED[:SCANS]`` into a SimulatorConfig; raise ValueError if malformed."""
-    from overlapnet_ros.data.simulator import SimulatorConfig
-    parts = spec[len(SIM_PREFIX):].split(':')
-    if not 1 <= len(parts) <= 2 or not all(p.isdigit() for p in parts):
-        raise ValueError(f'{spec!r}: a simulated sequence is sim:SEED or sim:SEED:SCANS')
-    return SimulatorConfig(seed=int(parts[0]),
-                           n_scans=int(parts[1]) if len(parts) == 2 else None)
 
 
 def cache_key(path, channels, sampling: PairSamplingConfig,
               projection: ProjectionConfig) -> str:
     """Ten hex digits that change with the sequence or any preparation setting."""
     if str(path).startswith(SIM_PREFIX):
-        source = simulator_spec(str(path)).model_dump(mode='json')
+        source = parse_simulator_spec(str(path)).model_dump(mode='json')
     else:
         source = str(Path(path).resolve())
     text = json.dumps({'path': source, 'channels': list(channels),
@@ -44,9 +32,22 @@ def cache_key(path, channels, sampling: PairSamplingConfig,
     return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
+def _open(path, simulated: bool):
+    if simulated:
+        from overlapnet_ros.data.simulator import SimulatedSequence
+        return SimulatedSequence(parse_simulator_spec(str(path)))
+    from overlapnet_ros.data.datasets import open_sequence
+    return open_sequence(path)
+
+
 def prepared_folder(path, cache_dir, channels, sampling: PairSamplingConfig,
-                    projection: ProjectionConfig) -> Path:
-    """Return the prepared folder of one sequence argument, preparing it if not cached."""
+                    projection: ProjectionConfig, retrieval=None, workers: int = 1) -> Path:
+    """
+    Return the prepared folder of one sequence argument, preparing it if not cached.
+
+    retrieval: a ``retrieval.RetrievalConfig`` to also write the folder's retrieval ground
+    truth (validation drives); a folder prepared elsewhere, without its sequence, gets none.
+    """
     simulated = str(path).startswith(SIM_PREFIX)
     if not simulated:
         path = Path(path)
@@ -57,19 +58,19 @@ def prepared_folder(path, cache_dir, channels, sampling: PairSamplingConfig,
     key = cache_key(path, channels, sampling, projection)
     name = str(path).replace(':', '-') if simulated else path.resolve().name
     out = Path(cache_dir) / f'{name}-{key}'
-    if is_prepared(out):  # meta.json is written last, so a finished folder has it
-        return out
-    if simulated:
-        from overlapnet_ros.data.simulator import SimulatedSequence
-        sequence = SimulatedSequence(simulator_spec(str(path)))
-    else:
-        from overlapnet_ros.data.datasets import open_sequence
-        sequence = open_sequence(path)
-    return prepare_sequence(sequence, out, channels=tuple(channels), sampling=sampling,
-                            projection=projection)
+    sequence = None
+    if not is_prepared(out):  # meta.json is written last, so a finished folder has it
+        sequence = _open(path, simulated)
+        prepare_sequence(sequence, out, channels=tuple(channels), sampling=sampling,
+                         projection=projection, workers=workers)
+    if retrieval is not None and not (out / 'retrieval.npz').is_file():
+        from overlapnet_ros.training.retrieval import prepare_retrieval
+        prepare_retrieval(sequence or _open(path, simulated), out, retrieval, workers=workers)
+    return out
 
 
 def prepare_all(paths, cache_dir, channels, sampling: PairSamplingConfig,
-                projection: ProjectionConfig) -> list:
+                projection: ProjectionConfig, retrieval=None, workers: int = 1) -> list:
     """Return the prepared folders of several sequence arguments, in order."""
-    return [prepared_folder(p, cache_dir, channels, sampling, projection) for p in paths]
+    return [prepared_folder(p, cache_dir, channels, sampling, projection, retrieval, workers)
+            for p in paths]

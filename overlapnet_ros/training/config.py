@@ -18,6 +18,7 @@ from overlapnet_ros.core.network.model import ModelConfig
 from overlapnet_ros.training.dataset import AugmentConfig
 from overlapnet_ros.training.losses import LossConfig
 from overlapnet_ros.training.pairs import PairSamplingConfig
+from overlapnet_ros.training.retrieval import RetrievalConfig
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 import yaml
@@ -36,7 +37,11 @@ class DataConfig(BaseModel):
     sampling: PairSamplingConfig = Field(default_factory=PairSamplingConfig)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     val_max_pairs: int | None = Field(2000, ge=1, description='validation pairs used')
+    retrieval: RetrievalConfig | None = Field(
+        default_factory=RetrievalConfig,
+        description='retrieval protocol on each validation drive; None: pairs only')
     workers: int = Field(0, ge=0, description='DataLoader worker processes')
+    prepare_workers: int = Field(2, ge=1, description='processes for ground truth')
 
 
 class OptimConfig(BaseModel):
@@ -68,7 +73,8 @@ class RuntimeConfig(BaseModel):
     checkpoint_every_steps: int = Field(200, ge=1)
     max_steps: int | None = Field(None, ge=1, description='stop after this many steps')
     max_minutes: float | None = Field(None, gt=0, description='wall-clock training budget')
-    best_metric: Literal['auc', 'f1_max', 'overlap_mae', 'yaw_error_mean_deg'] = 'auc'
+    best_metric: Literal['auc', 'f1_max', 'overlap_mae', 'yaw_error_mean_deg',
+                         'retrieval_auc', 'retrieval_recall_at_1'] = 'retrieval_auc'
     loop_threshold: float = Field(0.3, ge=0, le=1, description='overlap of a true loop')
 
 

@@ -1,25 +1,25 @@
 """
-Labelled scan pairs of prepared sequence folders as a torch Dataset, with yaw augmentation.
+Labelled scan pairs of prepared sequence folders as a torch Dataset, with augmentation.
 
 A prepared folder is what ``pairs.prepare_sequence`` writes: ``inputs.npy`` (memory mapped,
-opened lazily in each worker process), ``pairs.npz`` and ``meta.json``. Sample ``i`` is the
-pair's current (left) and reference (right) inputs and its overlap / yaw labels.
+opened lazily in each worker process), ``pairs.npz``, ``poses.npy`` and ``meta.json``.
+Sample ``i`` is the pair's current (left) and reference (right) inputs, its overlap / yaw
+labels, and where the two scans come from (folder number, scan indices, sensor positions),
+so a training step can label the cross pairs of a batch it knows to be disjoint.
 
-Yaw augmentation turns the reference sensor about its z axis by a multiple of
-``roll_step_columns`` columns: a sensor turned by +theta sees the scene theta W / 360 columns
-to the right (``core.network.yaw_bins``), so its image is the stored one rolled right by that many
-columns with its normal vectors rotated by -theta (normals live in the sensor frame), and
-its label is ``wrap(yaw_deg + theta)``. Range, intensity and semantics do not change; the
-overlap label does not either (the same points, seen from the same place). With 900 columns
-a step of 5 columns is 2 degrees, so labels move by whole yaw bins.
+Yaw augmentation turns the reference sensor about its z axis by a whole number of
+``roll_step_columns`` columns, uniform over +-``max_roll_deg``: a sensor turned by +theta
+sees the scene theta W / 360 columns to the right (``core.network.yaw_bins``), so its image
+is the stored one rolled right by that many columns with its normal vectors rotated by
+-theta (normals live in the sensor frame), and its label is ``wrap(yaw_deg + theta)``.
+Range, intensity and semantics do not change; the overlap label does not either (the same
+points, seen from the same place). The circular network's labels are exact at any column
+(0.4 degrees); the paper network's one-degree bins made its yaw head unable to follow large
+turns (its features move one bin per 2 columns, 0.8 degrees).
 
-Caveat, measured: the leg strides by 2 columns once, so turning an input by 2 columns
-(0.8 degrees) shifts its features, and the correlation peak, by exactly one bin, while the
-label moves by 0.8 bins (one bin per degree, ``core.network.yaw_bins``). The yaw head therefore
-cannot fit large turns (its error grows as 0.25 x yaw); with ``max_roll_deg`` 180 the yaw
-loss stayed at ~2.35 over 100 steps on simulator pairs, with 10 it fell from 1.63 to 1.33,
-at the same validation AUC (0.91). Large rolls still teach the delta head rotation
-invariance.
+Sensor augmentation (``SensorAugmentConfig``), drawn independently for each scan of a pair:
+range noise, dead beams (rows emptied), a blocked azimuth sector (columns emptied) and
+random pixel dropout; the effects real scans show and the simulator does not.
 """
 
 import json
@@ -33,15 +33,57 @@ import torch
 from torch.utils.data import Dataset, DistributedSampler
 
 
+class SensorAugmentConfig(BaseModel):
+    """Sensor effects added to each training scan (probabilities per scan)."""
+
+    model_config = ConfigDict(extra='forbid', frozen=True)
+
+    range_noise_m: float = Field(0.02, ge=0, description='Gaussian range noise sigma')
+    dead_beams_probability: float = Field(0.3, ge=0, le=1)
+    max_dead_beams: int = Field(4, ge=0, description='rows emptied when beams die')
+    sector_probability: float = Field(0.3, ge=0, le=1, description='an azimuth sector blocked')
+    max_sector_deg: float = Field(60.0, ge=0, le=360)
+    max_pixel_dropout: float = Field(0.1, ge=0, le=1, description='share of pixels dropped')
+
+
 class AugmentConfig(BaseModel):
     """Training-time augmentation of pairs."""
 
     model_config = ConfigDict(extra='forbid', frozen=True)
 
     yaw_roll: bool = Field(True, description='turn the reference sensor by a random yaw')
-    roll_step_columns: int = Field(5, ge=1, description='yaw step in image columns')
+    roll_step_columns: int = Field(1, ge=1, description='yaw step in image columns')
     max_roll_deg: float = Field(180.0, gt=0, le=180,
                                 description='turn by at most this much either way')
+    sensor: SensorAugmentConfig | None = Field(
+        default_factory=SensorAugmentConfig, description='sensor effects; None: off')
+
+
+def add_sensor_effects(image: np.ndarray, config: SensorAugmentConfig,
+                       rng: np.random.Generator) -> np.ndarray:
+    """
+    One scan's (C, H, W) input with sensor effects drawn from ``rng``; range is plane 0.
+
+    Emptied pixels are -1 in every plane, like pixels without a return.
+    """
+    out = np.array(image, dtype=np.float32)
+    height, width = out.shape[-2:]
+    valid = out[0] > 0
+    if config.range_noise_m > 0:
+        noise = rng.normal(0.0, config.range_noise_m, size=valid.shape).astype(np.float32)
+        out[0] = np.where(valid, np.maximum(out[0] + noise, 1e-3), out[0])
+    empty = np.zeros((height, width), bool)
+    if config.max_dead_beams and rng.random() < config.dead_beams_probability:
+        rows = rng.choice(height, int(rng.integers(1, config.max_dead_beams + 1)), replace=False)
+        empty[rows] = True
+    if config.max_sector_deg > 0 and rng.random() < config.sector_probability:
+        span = int(round(rng.uniform(0, config.max_sector_deg) / 360.0 * width))
+        start = int(rng.integers(width))
+        empty[:, (start + np.arange(span)) % width] = True
+    if config.max_pixel_dropout > 0:
+        empty |= rng.random((height, width)) < rng.uniform(0, config.max_pixel_dropout)
+    out[:, empty] = EMPTY
+    return out
 
 
 def is_prepared(path) -> bool:
@@ -119,6 +161,8 @@ class PairDataset(Dataset):
             overlap.append(data['overlap'].astype(np.float32))
             yaw.append(data['yaw_deg'].astype(np.float32))
         self.channels = channels
+        self.poses = [np.load(f / 'poses.npy') if (f / 'poses.npy').is_file() else None
+                      for f in self.folders]
         self.sequence = np.concatenate(sequence)
         self.pairs = np.concatenate(pairs)
         self.overlap = np.concatenate(overlap)
@@ -158,18 +202,27 @@ class PairDataset(Dataset):
         left = np.asarray(inputs[current], dtype=np.float32)
         right = np.asarray(inputs[reference], dtype=np.float32)
         yaw = self.yaw_deg[index]
+        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
         if self.augment is not None and self.augment.yaw_roll:
             width = right.shape[-1]
-            rng = np.random.default_rng([self.seed, self.epoch, int(index)])
             step = self.augment.roll_step_columns
             most = int(min(self.augment.max_roll_deg * width / 360.0, width / 2) // step)
             columns = int(rng.integers(-most, most + 1)) * step
             right = turn_sensor(right, columns, self._normal_offset)
             yaw = turned_yaw_deg(yaw, columns, width)
+        if self.augment is not None and self.augment.sensor is not None:
+            left = add_sensor_effects(left, self.augment.sensor, rng)
+            right = add_sensor_effects(right, self.augment.sensor, rng)
+        number = int(self.sequence[index])
+        poses = self.poses[number]
+        positions = (np.full((2, 3), np.nan) if poses is None
+                     else poses[[current, reference], :3, 3])
         return {'left': torch.from_numpy(left), 'right': torch.from_numpy(right),
                 'overlap': torch.tensor(self.overlap[index], dtype=torch.float32),
                 'yaw_deg': torch.tensor(yaw, dtype=torch.float32),
-                'index': torch.tensor(index, dtype=torch.int64)}
+                'index': torch.tensor(index, dtype=torch.int64),
+                'sequence': torch.tensor(number, dtype=torch.int64),
+                'positions': torch.from_numpy(np.asarray(positions, np.float64))}
 
 
 class PairSampler(DistributedSampler):

@@ -1,7 +1,18 @@
 """
-The training losses of OverlapNet (paper Sec. III-D): scaled-sigmoid overlap loss, yaw BCE.
+The training losses of OverlapNet (paper Sec. III-D and the circular network's).
 
-Choices (the paper and the authors' code differ; this is what we train with):
+Defaults (``overlap_loss: bce``, ``yaw_loss: softmax``) are the circular network's:
+
+- Overlap: binary cross entropy of the predicted overlap against the ground-truth overlap
+  as a soft label, per pair weighted. Its gradient in logit space is ``o_hat - o`` whatever
+  the error. Eq. 8's scaled sigmoid (``paper``) saturates: at an error of 0.5 its gradient is
+  ~1e-3 of its peak, so a far look-alike predicted at 0.8 is never corrected. Measured on
+  the first shipped model (issue 9): that is the retrieval failure mode.
+- Yaw: softmax cross entropy of the yaw logits (correlation / learned temperature) over
+  the N bins against a wrapped Gaussian of ``yaw_label_sigma_deg`` around the exact yaw
+  (the target is fractional, so 0.8-degree bins need no rounding).
+
+The paper network's choices (``overlap_loss: paper``, ``yaw_loss: bce``):
 
 - Overlap: eq. 8, ``L_O = sigmoid(s (|o_hat - o| + a) - b)`` with a = 0.25, b = 12, s = 24,
   averaged over the batch. It is ~0 for errors below 0.1 and ~1 above 0.9.
@@ -42,6 +53,11 @@ class LossConfig(BaseModel):
 
     model_config = ConfigDict(extra='forbid', frozen=True)
 
+    overlap_loss: Literal['bce', 'paper'] = Field(
+        'bce', description='bce: soft-label cross entropy; paper: eq. 8 scaled sigmoid')
+    yaw_loss: Literal['softmax', 'bce'] = Field(
+        'softmax', description='softmax: cross entropy over bins; bce: per-bin (authors)')
+
     overlap_weight: float = Field(5.0, ge=0, description='weight of the overlap loss')
     yaw_weight: float = Field(1.0, ge=0, description='weight of the yaw loss')
     a: float = Field(0.25, description='overlap loss offset a (eq. 8)')
@@ -51,17 +67,47 @@ class LossConfig(BaseModel):
                                    description='train yaw only on pairs with more overlap')
     yaw_pos_weight: float | None = Field(None, gt=0,
                                          description='weight of the positive bin; None: N - 1')
-    yaw_label_sigma_deg: float = Field(0.0, ge=0,
+    yaw_label_sigma_deg: float = Field(1.0, ge=0,
                                        description='0: one-hot label; > 0: Gaussian label')
     yaw_logits: Literal['raw', 'standardized'] = Field(
         'standardized', description='BCE on raw correlation scores or on per-pair z-scores')
     yaw_z_offset: float = Field(3.0, description='standardized: BCE logits are z - offset')
+    inbatch_negative_weight: float = Field(
+        0.5, ge=0, description='weight of the in-batch negatives relative to the batch '
+        '(circular network; 0: off)')
+    inbatch_min_distance_m: float = Field(
+        150.0, gt=0, description='sensors farther apart cannot overlap (2 x GT range cap)')
 
 
 def overlap_loss(predicted: torch.Tensor, target: torch.Tensor, a: float = 0.25,
                  b: float = 12.0, s: float = 24.0) -> torch.Tensor:
     """Eq. 8 averaged over the batch; predicted, target: (B,) overlaps in [0, 1]."""
     return torch.sigmoid(s * ((predicted - target).abs() + a) - b).mean()
+
+
+def weighted_overlap_loss(predicted: torch.Tensor, target: torch.Tensor,
+                          weight: torch.Tensor | None = None,
+                          config: 'LossConfig | None' = None) -> torch.Tensor:
+    """
+    Compute the configured overlap loss of (M,) pairs, weighted (``weight`` (M,), None: 1 each).
+
+    Returns the weighted mean (0 attached to the graph when M is 0).
+    """
+    config = config or LossConfig()
+    predicted, target = predicted.float(), target.float()
+    if config.overlap_loss == 'paper':
+        per_pair = torch.sigmoid(config.s * ((predicted - target).abs() + config.a) - config.b)
+    else:
+        # written out: F.binary_cross_entropy raises on NaN, which must reach the trainer's
+        # non-finite check as a NaN loss instead
+        p = predicted.clamp(1e-6, 1 - 1e-6)
+        per_pair = -(target * torch.log(p) + (1 - target) * torch.log1p(-p))
+    if weight is None:
+        weight = torch.ones_like(per_pair)
+    total = weight.sum()
+    if float(total) <= 0:
+        return predicted.sum() * 0.0
+    return (per_pair * weight).sum() / total
 
 
 def yaw_targets(yaw_deg, n_bins: int, sigma_deg: float = 0.0) -> np.ndarray:
@@ -107,10 +153,13 @@ def yaw_loss(logits: torch.Tensor, yaw_deg: torch.Tensor, overlap: torch.Tensor,
     if not bool(keep.any()):
         return logits.sum() * 0.0
     logits = logits[keep].float()
-    if config.yaw_logits == 'standardized':
+    if config.yaw_loss == 'bce' and config.yaw_logits == 'standardized':
         logits = standardize(logits) - config.yaw_z_offset
     targets = torch.from_numpy(yaw_targets(yaw_deg[keep].detach().cpu().numpy(), n_bins,
                                            config.yaw_label_sigma_deg)).to(logits.device)
+    if config.yaw_loss == 'softmax':
+        targets = targets / targets.sum(dim=-1, keepdim=True)
+        return -(targets * torch.log_softmax(logits, dim=-1)).sum(dim=-1).mean()
     pos_weight = config.yaw_pos_weight if config.yaw_pos_weight is not None else n_bins - 1.0
     return F.binary_cross_entropy_with_logits(
         logits, targets, pos_weight=torch.tensor(pos_weight, device=logits.device))
@@ -126,7 +175,7 @@ def combined_loss(overlap_pred: torch.Tensor, yaw_logits: torch.Tensor,
     Returns (total scalar tensor, {'overlap': L_O, 'yaw': L_Y}).
     """
     config = config or LossConfig()
-    l_overlap = overlap_loss(overlap_pred.float(), overlap.float(), config.a, config.b, config.s)
+    l_overlap = weighted_overlap_loss(overlap_pred, overlap, None, config)
     l_yaw = yaw_loss(yaw_logits, yaw_deg, overlap, config)
     total = config.overlap_weight * l_overlap + config.yaw_weight * l_yaw
     return total, {'overlap': float(l_overlap.detach()), 'yaw': float(l_yaw.detach())}

@@ -2,15 +2,38 @@
 One training step of OverlapNet: the forward pass as trained, the loss, the update.
 
 ``PairForward`` is the module that torch's DistributedDataParallel wraps: both legs in one
-batch and the delta head under bfloat16 autocast (optional), the correlation head in
-float32, because its logits are raw dot products of 128 x 360 features whose bfloat16
-rounding (3 significant digits) would blur the yaw peak.
+batch under bfloat16 autocast (optional). The paper's delta head runs under autocast too,
+its correlation head in float32 (raw dot products of 128 x 360 features, whose bfloat16
+rounding would blur the yaw peak); the circular network's heads run in float32.
+
+In-batch negatives (circular network): the pairs of a batch come from different places, so
+the current scan of pair i and the reference scan of pair j != i are a free negative when
+they are known not to overlap: from different sequences, or from one sequence with sensors
+farther apart than twice the ground truth's range. Their overlap loss (label 0) adds
+``inbatch_negative_weight`` times the batch's weight; the yaw loss skips them.
 """
 
+import numpy as np
 from overlapnet_ros.core.network.model import OverlapNet
-from overlapnet_ros.training.losses import combined_loss, LossConfig
+from overlapnet_ros.training.losses import LossConfig, weighted_overlap_loss, yaw_loss
 import torch
 from torch import nn
+
+
+def inbatch_negatives(sequence: torch.Tensor, positions: torch.Tensor,
+                      min_distance_m: float) -> torch.Tensor:
+    """
+    (M, 2) index pairs (i, j), i != j, whose current i and reference j cannot overlap.
+
+    sequence: (B,) folder numbers; positions: (B, 2, 3) current / reference sensor positions
+    (NaN when unknown: then only pairs across sequences count).
+    """
+    sequence = sequence.cpu().numpy()
+    positions = positions.cpu().numpy()
+    i, j = np.nonzero(~np.eye(len(sequence), dtype=bool))
+    distance = np.linalg.norm(positions[i, 0] - positions[j, 1], axis=1)
+    known = (sequence[i] != sequence[j]) | (np.nan_to_num(distance, nan=0.0) > min_distance_m)
+    return torch.from_numpy(np.stack([i[known], j[known]], axis=1).astype(np.int64))
 
 
 class PairForward(nn.Module):
@@ -22,10 +45,24 @@ class PairForward(nn.Module):
         self.bf16 = bf16
         self.blocked = blocked
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor):
-        """Run both legs (one batch), the delta head and the correlation head."""
+    def forward(self, left: torch.Tensor, right: torch.Tensor,
+                cross: torch.Tensor | None = None):
+        """
+        Run both legs (one batch) and the heads on the B pairs, then on the M ``cross`` pairs.
+
+        cross: (M, 2) (current i, reference j) index pairs (circular network only). Returns
+        overlap (B + M,) and yaw logits (B + M, W').
+        """
         device_type = left.device.type
         images = torch.cat([left, right]).contiguous(memory_format=torch.channels_last)
+        if not self.model.is_paper:
+            with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.bf16):
+                features = self.model.embed(images)
+            current, reference = features.float().split(len(left))
+            if cross is not None and len(cross):
+                current = torch.cat([current, current[cross[:, 0]]])
+                reference = torch.cat([reference, reference[cross[:, 1]]])
+            return self.model.heads(current, reference)
         with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.bf16):
             features = self.model.embed(images)
             current, reference = features.split(len(left))
@@ -52,9 +89,24 @@ def train_step(forward: nn.Module, optimizer: torch.optim.Optimizer, batch: dict
     left = batch['left'].to(device, non_blocking=True)
     right = batch['right'].to(device, non_blocking=True)
     overlap_true = batch['overlap'].to(device)
-    overlap, yaw_logits = forward(left, right)
-    loss, parts = combined_loss(overlap, yaw_logits, overlap_true, batch['yaw_deg'].to(device),
-                                loss_config)
+    size = len(left)
+    model = getattr(forward, 'module', forward).model
+    cross = None
+    if loss_config.inbatch_negative_weight > 0 and not model.is_paper and 'sequence' in batch:
+        cross = inbatch_negatives(batch['sequence'], batch['positions'],
+                                  loss_config.inbatch_min_distance_m).to(device)
+    overlap, yaw_logits = forward(left, right, cross) if cross is not None else forward(
+        left, right)
+    n_cross = len(overlap) - size
+    target = torch.cat([overlap_true, overlap_true.new_zeros(n_cross)])
+    weight = torch.cat([torch.ones(size, device=device),
+                        torch.full((n_cross,), loss_config.inbatch_negative_weight * size
+                                   / max(n_cross, 1), device=device)])
+    l_overlap = weighted_overlap_loss(overlap, target, weight, loss_config)
+    l_yaw = yaw_loss(yaw_logits[:size], batch['yaw_deg'].to(device), overlap_true, loss_config)
+    loss = loss_config.overlap_weight * l_overlap + loss_config.yaw_weight * l_yaw
+    parts = {'overlap': float(l_overlap.detach()), 'yaw': float(l_yaw.detach()),
+             'cross_pairs': n_cross}
     optimizer.zero_grad(set_to_none=True)
     parts['skipped'] = not bool(torch.isfinite(loss))
     if parts['skipped']:

@@ -14,13 +14,16 @@ import math
 from pathlib import Path
 import time
 
+import numpy as np
 from overlapnet_ros.core.images.projection import ProjectionConfig
 from overlapnet_ros.core.network.checkpoint import read_checkpoint, save_checkpoint
 from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
+from overlapnet_ros.data.simulator import parse_simulator_spec as simulator_spec, SIM_PREFIX
 from overlapnet_ros.training import distributed
-from overlapnet_ros.training.cache import prepare_all, SIM_PREFIX, simulator_spec
+from overlapnet_ros.training.cache import prepare_all
 from overlapnet_ros.training.config import TrainConfig, write_config
 from overlapnet_ros.training.dataset import PairDataset, PairSampler
+from overlapnet_ros.training.retrieval import retrieval_metrics
 from overlapnet_ros.training.step import PairForward, train_step
 from overlapnet_ros.training.validation import score, validate
 import torch
@@ -29,7 +32,8 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 HIGHER_IS_BETTER = {'auc': True, 'f1_max': True, 'overlap_mae': False,
-                    'yaw_error_mean_deg': False}
+                    'yaw_error_mean_deg': False, 'retrieval_auc': True,
+                    'retrieval_recall_at_1': True}
 
 
 @dataclass
@@ -64,8 +68,9 @@ def _better(metric: str, value, best) -> bool:
 
 
 def _sequence_id(spec: str) -> str:
-    if spec.startswith(SIM_PREFIX):  # one simulated town per seed, however many scans
-        return f'simulator seed {simulator_spec(spec).seed}'
+    if spec.startswith(SIM_PREFIX):  # one simulated town per environment and seed
+        config = simulator_spec(spec)
+        return f'simulator seed {config.seed}, town {config.town}'
     return str(Path(spec).resolve())
 
 
@@ -101,16 +106,18 @@ class Trainer:
         cache = Path(cfg.data.cache_dir) if cfg.data.cache_dir else self.run_dir / 'cache'
         projection = ProjectionConfig(height=cfg.model.height, width=cfg.model.width)
         args = (cache, cfg.model.channels, cfg.data.sampling, projection)
+        workers = {'workers': cfg.data.prepare_workers}
         if self.ctx.is_main:  # rank 0 prepares, the others then find the finished cache
-            prepare_all(cfg.data.train, *args)
-            prepare_all(cfg.data.val, *args)
+            prepare_all(cfg.data.train, *args, **workers)
+            prepare_all(cfg.data.val, *args, cfg.data.retrieval, **workers)
         distributed.barrier(self.ctx)
         train = PairDataset(prepare_all(cfg.data.train, *args), cfg.model.channels,
                             cfg.data.augment, seed=cfg.runtime.seed)
         val = None
         if cfg.data.val:
-            val = PairDataset(prepare_all(cfg.data.val, *args), cfg.model.channels,
-                              seed=cfg.runtime.seed, max_pairs=cfg.data.val_max_pairs)
+            val = PairDataset(prepare_all(cfg.data.val, *args, cfg.data.retrieval),
+                              cfg.model.channels, seed=cfg.runtime.seed,
+                              max_pairs=cfg.data.val_max_pairs)
         return train, val
 
     def _model(self) -> OverlapNet:
@@ -152,8 +159,23 @@ class Trainer:
                              (self.ctx.rank, self.ctx.world_size))
             record.update(score(val, distributed.gather_objects(self.ctx, shard),
                                 cfg.loop_threshold))
+            if self.ctx.is_main:
+                record.update(self._retrieval(model, val))
             record['val_seconds'] = round(time.monotonic() - started, 1)
         return record
+
+    def _retrieval(self, model, val) -> dict:
+        """Average the retrieval metrics over the validation drives that have retrieval.npz."""
+        runs = []
+        for number, folder in enumerate(val.folders):
+            if (folder / 'retrieval.npz').is_file():
+                truth = dict(np.load(folder / 'retrieval.npz'))
+                runs.append(retrieval_metrics(model, val.inputs(number), val.poses[number],
+                                              truth))
+        if not runs:
+            return {}
+        return {key: (float(np.mean([r[key] for r in runs if r[key] is not None]))
+                      if any(r[key] is not None for r in runs) else None) for key in runs[0]}
 
     def run(self) -> TrainResult:
         """Train until the epochs, ``max_steps`` or ``max_minutes`` run out; save; return."""

@@ -8,7 +8,6 @@ same function as the model, several times faster); on CUDA the model's own block
 
 import numpy as np
 from overlapnet_ros.core.network.inference import FastOverlapNet
-from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
 from overlapnet_ros.training.metrics import validation_metrics
 import torch
 
@@ -54,11 +53,11 @@ def predict_pairs(model, dataset, indices, device: torch.device, bf16: bool = Tr
             if fast is not None:
                 overlap[rows], yaw[rows] = fast.overlap_and_yaw(query, refs)
             else:
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                    o = model.delta_head.forward_blocked(query[None], refs)
-                logits = model.correlation_head(query[None].float(), refs.float())
+                with torch.autocast(device.type, dtype=torch.bfloat16,
+                                    enabled=bf16 and model.is_paper):
+                    o, logits = model.heads(query[None], refs, blocked=True)
                 overlap[rows] = o.float().cpu().numpy()
-                yaw[rows] = yaw_bin_to_deg(logits.argmax(-1).cpu().numpy(), logits.shape[-1])
+                yaw[rows] = model.yaw_deg(logits)
     model.train(was_training)
     return overlap, yaw
 

@@ -105,7 +105,7 @@ def sequence_pair_overlaps(scans, poses: np.ndarray, pairs: np.ndarray,
     reachable = distance <= 2.0 * config.max_range_m
     if progress is not None and (~reachable).any():
         progress(int((~reachable).sum()))
-    if workers > 1:
+    if workers > 1 and len(pairs):
         return _parallel_overlaps(scans, poses, pairs, config, progress, workers)
     cache = {}
 

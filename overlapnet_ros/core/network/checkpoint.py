@@ -13,7 +13,9 @@ from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
 import pydantic
 import torch
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+# Version 1 files predate ModelConfig.architecture; they all hold the paper's network.
+READABLE_VERSIONS = (1, 2)
 _KEYS = {'state_dict', 'config', 'version'}
 
 
@@ -61,9 +63,11 @@ def read_checkpoint(path) -> dict:
         found = sorted(payload) if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f'{path}: not an OverlapNet checkpoint: expected keys '
                          f'{sorted(_KEYS)}, found {found}')
-    if payload['version'] != CHECKPOINT_VERSION:
+    if payload['version'] not in READABLE_VERSIONS:
         raise ValueError(f"{path}: checkpoint version {payload['version']!r} is not supported "
-                         f'(this code reads version {CHECKPOINT_VERSION})')
+                         f'(this code reads versions {list(READABLE_VERSIONS)})')
+    if payload['version'] == 1 and isinstance(payload['config'], dict):
+        payload['config'] = {'architecture': 'paper', **payload['config']}
     return payload
 
 
@@ -119,4 +123,5 @@ def check_state_dict(path, model: OverlapNet, state_dict) -> None:
                             f'({model.config.in_channels} input channels '
                             f'{list(model.config.channels)}) needs {tuple(expected[key].shape)}')
     if problems:
-        raise ValueError(f'{path}: weights do not match the model: ' + '; '.join(problems))
+        raise ValueError(f'{path}: weights do not match the {model.config.architecture} model: '
+                         + '; '.join(problems))

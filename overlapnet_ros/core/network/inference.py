@@ -1,16 +1,19 @@
 """
 Fast inference with a trained OverlapNet: the same function as the reference model, faster.
 
-The delta head dominates the cost (the literal delta tensor of one pair is 360 x 360 x 128).
-Here its first convolution, linear with a 1x15 stride-15 kernel, is a matmul of row blocks of
-|left_i - right_j| (built in a reused bfloat16 buffer that stays in cache) with the kernel;
-conv2 is a matmul too, conv3 a bfloat16 channels-last convolution, and the leg runs under
-bfloat16 autocast. One query is matched against K candidates per call; features are never
-re-stacked from a cache, the caller passes them as one (K, 128, W') tensor.
+The leg runs under bfloat16 autocast with channels-last memory. The circular network's heads
+are cheap (FFT correlation and a small per-column network) and run as they are, in float32.
+The paper's delta head dominates its cost (the literal delta tensor of one pair is 360 x 360
+x 128): here its first convolution, linear with a 1x15 stride-15 kernel, is a matmul of row
+blocks of |left_i - right_j| (built in a reused bfloat16 buffer that stays in cache) with the
+kernel; conv2 is a matmul too, conv3 a bfloat16 channels-last convolution. One query is
+matched against K candidates per call; features are never re-stacked from a cache, the
+caller passes them as one (K, 128, W') tensor.
 """
 
 import numpy as np
-from overlapnet_ros.core.network.model import DELTA_BLOCK, OverlapNet
+from overlapnet_ros.core.network.model import OverlapNet
+from overlapnet_ros.core.network.paper import DELTA_BLOCK
 from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
 import torch
 from torch.nn import functional as F
@@ -30,7 +33,11 @@ class FastOverlapNet:
         self.model = model.eval()
         self.dtype = torch.bfloat16 if bf16 else torch.float32
         self.rows_per_block = rows_per_block
-        head = model.delta_head
+        self._buffer = torch.empty(0, dtype=self.dtype)
+        if model.is_paper:
+            self._prepare_delta_head(model.delta_head)
+
+    def _prepare_delta_head(self, head):
         dt = self.dtype
         with torch.no_grad():
             self._w1 = head.conv1_weight_matrix().to(dt).contiguous()
@@ -46,7 +53,6 @@ class FastOverlapNet:
             self._wd = head.dense.weight.reshape(head.conv3.out_channels, side, side).permute(
                 1, 2, 0).reshape(-1, 1).float().contiguous()
             self._bd = head.dense.bias.float()
-        self._buffer = torch.empty(0, dtype=dt)
 
     @torch.no_grad()
     def embed(self, images) -> torch.Tensor:
@@ -58,7 +64,9 @@ class FastOverlapNet:
 
     @torch.no_grad()
     def overlap(self, query: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
-        """Delta-head overlap of a (128, W') query with (K, 128, W') candidates: (K,) float32."""
+        """Overlap of a (128, W') query with (K, 128, W') candidates: (K,) float32."""
+        if not self.model.is_paper:
+            return self.model.heads(query[None].float(), candidates.float())[0]
         out1 = self._conv1(query, candidates)  # (K, W', G, 64), NHWC
         k, _, blocks, channels = out1.shape
         x = out1[:, :blocks * DELTA_BLOCK].reshape(k, blocks, DELTA_BLOCK, blocks, channels)
@@ -94,6 +102,8 @@ class FastOverlapNet:
     @torch.no_grad()
     def yaw_scores(self, query: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
         """Correlation-head scores of a query against K candidates: (K, W') float32."""
+        if not self.model.is_paper:
+            return self.model.heads(query[None].float(), candidates.float())[1]
         width = query.shape[-1]
         gram = candidates.float().transpose(1, 2) @ query.float()  # [k, w, a]: right w . left a
         shift = torch.arange(width)
@@ -114,6 +124,10 @@ class FastOverlapNet:
             candidates = candidates[None]
         if len(candidates) == 0:
             return np.zeros(0), np.zeros(0)
+        if not self.model.is_paper:
+            with torch.no_grad():
+                overlap, logits = self.model.heads(query[None].float(), candidates.float())
+            return overlap.double().numpy(), self.model.yaw_deg(logits)
         overlap = self.overlap(query, candidates)
         bins = self.yaw_scores(query, candidates).argmax(-1)
         return (overlap.double().numpy(),

@@ -13,7 +13,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 from overlapnet_ros.core.network.checkpoint import check_state_dict
-from overlapnet_ros.core.network.model import LEG_LAYERS, ModelConfig, OverlapNet
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
+from overlapnet_ros.core.network.paper import LEG_LAYERS
 import torch
 
 # Keras layer name -> our module
@@ -96,7 +97,7 @@ def convert_keras(path, channels=None) -> OverlapNet:
             raise ValueError(f'{path}: s_conv1 takes {in_channels} input channels; pass the '
                              'channel names explicitly')
         channels = DEFAULT_CHANNELS[in_channels]
-    config = ModelConfig(channels=tuple(channels))
+    config = ModelConfig(architecture='paper', channels=tuple(channels))
     if config.in_channels != in_channels:
         raise ValueError(f'{path}: s_conv1 takes {in_channels} input channels, but channels '
                          f'{list(config.channels)} make {config.in_channels}')

@@ -1,5 +1,5 @@
 """
-OverlapNet (Chen et al., RSS 2020, Table I): a shared-weight leg, a delta head, a correlation head.
+The paper's network (Chen et al., RSS 2020, Table I): valid-padded leg, delta + correlation heads.
 
 Tensors are NCHW. A leg maps a (B, C, 64, 900) input to a (B, 128, 360) feature volume (its
 single row dropped). Heads take a left (current scan) and a right (reference scan) volume.
@@ -14,8 +14,6 @@ initialisation; the paper's one-bin-per-degree reading of the correlation head i
 yaw labels train it to, not a structural property.
 """
 
-from overlapnet_ros.core.images.channels import ChannelName, input_channel_count, SemanticPCA
-from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -39,49 +37,11 @@ DELTA_BLOCK = 15  # the delta head's 1x15 / 15x1 stride-15 convolutions
 
 
 def leg_output_shape(height: int, width: int) -> tuple[int, int]:
-    """Rows and columns of the leg's feature volume for an input of height x width (valid)."""
+    """Rows and columns of the paper leg's feature volume for a height x width input (valid)."""
     for _, _, (kh, kw), (sh, sw) in LEG_LAYERS:
         height = (height - kh) // sh + 1
         width = (width - kw) // sw + 1
     return height, width
-
-
-class ModelConfig(BaseModel):
-    """What a checkpoint must carry to rebuild its network: input channels and image size."""
-
-    model_config = ConfigDict(extra='forbid', frozen=True)
-
-    channels: tuple[ChannelName, ...] = ('range', 'normal')
-    height: int = 64
-    width: int = 900
-    semantic_pca: SemanticPCA | None = None
-
-    @field_validator('channels')
-    @classmethod
-    def _check_channels(cls, channels):
-        if not channels:
-            raise ValueError('at least one input channel is needed')
-        if len(set(channels)) != len(channels):
-            raise ValueError(f'input channels repeat: {channels}')
-        return channels
-
-    @model_validator(mode='after')
-    def _check_geometry(self):
-        rows, cols = leg_output_shape(self.height, self.width)
-        if rows != 1 or cols // DELTA_BLOCK < 3:
-            raise ValueError(f'a {self.height}x{self.width} input gives a {rows}x{cols} leg '
-                             'output; the heads need 1 row and at least 45 columns')
-        return self
-
-    @property
-    def in_channels(self) -> int:
-        """Count the input tensor channels C."""
-        return input_channel_count(self.channels)
-
-    @property
-    def feature_width(self) -> int:
-        """Columns of the leg output (360 for 900-column images): the number of yaw bins."""
-        return leg_output_shape(self.height, self.width)[1]
 
 
 def _keras_init(module: nn.Module):
@@ -199,38 +159,3 @@ class CorrelationHead(nn.Module):
         padded = torch.cat([left[..., half:], left, left[..., :half - 1]], dim=-1)
         scores = F.conv1d(padded.reshape(1, batch * channels, -1), right, groups=batch)
         return scores[0]
-
-
-class OverlapNet(nn.Module):
-    """The siamese network: one leg applied to both scans, then the two heads."""
-
-    def __init__(self, config: ModelConfig | None = None):
-        super().__init__()
-        self.config = config or ModelConfig()
-        self.leg = Leg(self.config.in_channels)
-        self.delta_head = DeltaHead(self.config.feature_width)
-        self.correlation_head = CorrelationHead()
-
-    def embed(self, images: torch.Tensor) -> torch.Tensor:
-        """Leg features of (B, C, H, W) images: (B, 128, W')."""
-        return self.leg(images)
-
-    def heads(self, left: torch.Tensor, right: torch.Tensor, blocked: bool = False):
-        """Overlap (B,) and yaw logits (B, W') of left/right features; blocked: see DeltaHead."""
-        if blocked:
-            overlap = self.delta_head.forward_blocked(left, right)
-        else:
-            overlap = self.delta_head(left, right)
-        return overlap, self.correlation_head(left, right)
-
-    def forward(self, left_images: torch.Tensor, right_images: torch.Tensor,
-                blocked: bool = False):
-        """
-        Run both legs (one batch) and both heads on (B, C, H, W) current / reference images.
-
-        Returns overlap (B,) in [0, 1] and yaw logits (B, W'); the yaw is
-        ``yaw_bin_to_deg(logits.argmax(-1))``.
-        """
-        features = self.leg(torch.cat([left_images, right_images]))
-        left, right = features.split(len(left_images))
-        return self.heads(left, right, blocked=blocked)

@@ -39,3 +39,25 @@ def yaw_deg_to_bin(yaw_deg, n_bins: int = YAW_BINS):
     yaw_deg = np.asarray(yaw_deg, dtype=np.float64)
     bins = np.floor(-yaw_deg * (n_bins / 360.0) + 0.5) - n_bins // 2
     return (bins.astype(np.int64) % n_bins).astype(np.int64)
+
+
+def peak_bins(scores, refine: bool = False) -> np.ndarray:
+    """
+    Peak bin of each row of (K, N) correlation scores: the argmax, or refined below one bin.
+
+    refine: fit a parabola through the peak and its two (circular) neighbours and return its
+    vertex, a float in [peak - 0.5, peak + 0.5]; ``yaw_bin_to_deg`` takes fractional bins.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    peak = scores.argmax(axis=-1)
+    if not refine:
+        return peak
+    rows = np.arange(len(scores))
+    n_bins = scores.shape[-1]
+    left = scores[rows, (peak - 1) % n_bins]
+    centre = scores[rows, peak]
+    right = scores[rows, (peak + 1) % n_bins]
+    curvature = left - 2.0 * centre + right
+    safe = np.where(curvature < 0, curvature, -1.0)  # a flat or dipped peak stays put
+    offset = np.where(curvature < 0, 0.5 * (left - right) / safe, 0.0)
+    return peak + np.clip(offset, -0.5, 0.5)
