@@ -124,3 +124,25 @@ def test_scan_files(tmp_path, kitti_scan):
     with pytest.raises(ValueError, match='unknown scan format'):
         (tmp_path / 'e.las').write_bytes(b'')
         read_scan(tmp_path / 'e.las')
+
+
+@pytest.mark.parametrize('sequence', ['01', '04', '08', '10'])
+def test_kitti_folder_with_some_frames_takes_their_rows(kitti_dir, sequence):
+    """The shared 01-10 folders hold frames 0, 5 and 9 with the whole poses.txt / times.txt."""
+    from overlapnet_ros.data.kitti import read_poses
+    folder = kitti_dir.parent / sequence
+    seq = KittiSequence(folder)
+    assert seq.frames.tolist() == [0, 5, 9]
+    every = read_poses(folder / 'poses.txt', read_calib_tr(folder / 'calib.txt'))
+    np.testing.assert_array_equal(seq.poses, every[[0, 5, 9]])
+    times = np.loadtxt(folder / 'times.txt')
+    np.testing.assert_array_equal(seq.timestamps, times[[0, 5, 9]])
+
+
+def test_kitti_frames_beyond_the_poses_are_a_clear_error(kitti_dir, tmp_path):
+    folder = tmp_path / 'seq'
+    (folder / 'velodyne').mkdir(parents=True)
+    read_scan(kitti_dir / 'velodyne' / '000000.bin').tofile(folder / 'velodyne' / '000042.bin')
+    (folder / 'times.txt').write_text('0.0\n0.1\n')
+    with pytest.raises(ValueError, match='frame 42'):
+        KittiSequence(folder)

@@ -5,30 +5,15 @@ import json
 
 def run(args) -> int:
     """Open the sequence and write it as a bag."""
-    from overlapnet_ros.data.datasets import open_sequence
+    from overlapnet_ros.data.datasets import open_sequence, SequenceHead
     from overlapnet_ros.data.rosbag import write_sequence_bag
     sequence = open_sequence(args.sequence, poses_file=getattr(args, 'poses', None))
     if args.scans:
-        sequence = _Head(sequence, args.scans)
+        sequence = SequenceHead(sequence, args.scans)
     out = write_sequence_bag(sequence, args.out, storage=args.storage)
     print(json.dumps({'scans': len(sequence), 'ground_truth': sequence.poses is not None,
                       'storage': args.storage, 'out': str(out)}))
     return 0
-
-
-class _Head:
-    """The first ``n`` scans of a sequence."""
-
-    def __init__(self, sequence, n):
-        self.sequence, self.n = sequence, min(n, len(sequence))
-        self.timestamps = sequence.timestamps[:self.n]
-        self.poses = None if sequence.poses is None else sequence.poses[:self.n]
-
-    def __len__(self):
-        return self.n
-
-    def __getitem__(self, index):
-        return self.sequence[index]
 
 
 def register(subparsers):

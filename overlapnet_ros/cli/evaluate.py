@@ -15,21 +15,6 @@ import tempfile
 import numpy as np
 
 
-class _Head:
-    """The first ``n`` scans of a sequence (dataset contract)."""
-
-    def __init__(self, sequence, n: int):
-        self.sequence, self.n = sequence, min(int(n), len(sequence))
-        self.timestamps = np.asarray(sequence.timestamps)[:self.n]
-        self.poses = None if sequence.poses is None else np.asarray(sequence.poses)[:self.n]
-
-    def __len__(self):
-        return self.n
-
-    def __getitem__(self, index):
-        return self.sequence[index]
-
-
 class _DiskCached:
     """A sequence whose scans are kept as .npy files once made (ray casting is the slow part)."""
 
@@ -60,12 +45,12 @@ def open_sequence_for_evaluation(spec: str, poses=None, n_scans=None, scratch=No
                                                SimulatedSequence)
     if spec.startswith(SIM_PREFIX):  # --scans wins over sim:SEED:SCANS
         return _DiskCached(SimulatedSequence(parse_simulator_spec(spec, n_scans)), scratch)
-    from overlapnet_ros.data.datasets import open_sequence
+    from overlapnet_ros.data.datasets import open_sequence, SequenceHead
     sequence = open_sequence(spec, poses_file=poses)
     if sequence.poses is None:
         raise ValueError(f'{spec}: no ground-truth poses (KITTI: poses.txt in the folder or '
                          '--poses; rosbag2: nav_msgs/Odometry on /ground_truth)')
-    return _Head(sequence, n_scans) if n_scans else sequence
+    return SequenceHead(sequence, n_scans) if n_scans else sequence
 
 
 def load_configs(path):

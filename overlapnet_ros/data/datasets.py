@@ -24,3 +24,23 @@ def open_sequence(path, poses_file=None):
         return BagSequence(path)
     raise ValueError(f'{path}: not a KITTI folder (velodyne/), a Ford Campus folder '
                      '(SCANS/Scan*.mat) or a rosbag2')
+
+
+class SequenceHead:
+    """The first ``n`` scans of a dataset-contract sequence (the same contract)."""
+
+    def __init__(self, sequence, n: int):
+        import numpy as np
+        self.sequence, self.n = sequence, min(int(n), len(sequence))
+        self.timestamps = np.asarray(sequence.timestamps)[:self.n]
+        self.poses = None if sequence.poses is None else np.asarray(sequence.poses)[:self.n]
+
+    def __len__(self) -> int:
+        """Return the number of scans kept."""
+        return self.n
+
+    def __getitem__(self, index: int):
+        """Scan ``index`` of the underlying sequence (IndexError past ``n``)."""
+        if not -self.n <= int(index) < self.n:
+            raise IndexError(f'scan {index} out of range for {self.n} scans')
+        return self.sequence[int(index) % self.n]

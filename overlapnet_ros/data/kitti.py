@@ -38,7 +38,8 @@ class KittiSequence:
     A KITTI odometry sequence folder, following the project's dataset contract.
 
     ``seq[i]`` -> (N, 4) float32 scan; ``poses`` (N, 4, 4) LiDAR poses in the world (None
-    without a poses file); ``timestamps`` (N,) seconds.
+    without a poses file); ``timestamps`` (N,) seconds; ``frames`` (N,) the frame number of
+    each scan (its file name), which picks its rows of times.txt and poses.txt.
     """
 
     def __init__(self, folder, poses_file=None):
@@ -58,13 +59,20 @@ class KittiSequence:
             self.timestamps = 0.1 * np.arange(len(self.scan_files))
         poses_file = Path(poses_file) if poses_file else self.folder / 'poses.txt'
         self.poses = read_poses(poses_file, self.tr) if poses_file.is_file() else None
-        # The shared sample holds the first scans of a sequence with all its poses.
-        n = len(self.scan_files)
-        if len(self.timestamps) < n or (self.poses is not None and len(self.poses) < n):
-            raise ValueError(f'{self.folder}: fewer times/poses than the {n} scans')
-        self.timestamps = self.timestamps[:n]
+        # A folder may hold some of a sequence's scans (e.g. frames 0, 5 and 9) with all its
+        # times and poses: each scan takes the rows of its frame number, NNNNNN.bin.
+        try:
+            self.frames = np.array([int(f.stem) for f in self.scan_files], dtype=np.int64)
+        except ValueError:
+            raise ValueError(f'{velodyne}: scan files must be named by frame, 000000.bin, '
+                             '...') from None
+        last = int(self.frames.max())
+        if len(self.timestamps) <= last or (self.poses is not None and len(self.poses) <= last):
+            raise ValueError(f'{self.folder}: times.txt / poses.txt have fewer rows than '
+                             f'frame {last} needs')
+        self.timestamps = self.timestamps[self.frames]
         if self.poses is not None:
-            self.poses = self.poses[:n]
+            self.poses = self.poses[self.frames]
 
     def __len__(self) -> int:
         return len(self.scan_files)
