@@ -45,6 +45,7 @@ model:                  # core/network/model.py ModelConfig; stored in every che
   height: 64
   width: 900
   semantic_pca: null
+  descriptor_dim: 256   # global descriptor (GeM head, core/network/descriptor.py); 0: none
 
 optim:
   lr: 0.0001            # Adam (paper 1e-3 with Adagrad; Adam 1e-3 diverges here)
@@ -54,6 +55,7 @@ optim:
   steps_per_epoch: null # cap an epoch at this many steps (null: every pair once)
   batch_size: 8         # pairs per step and process
   grad_clip: null       # max gradient norm
+  frozen: []            # parameter prefixes kept fixed, e.g. [leg, circular_heads]
   loss:                 # training/losses.py
     overlap_loss: bce       # bce (soft-label cross entropy) or paper (eq. 8)
     yaw_loss: softmax       # softmax over the bins, or bce per bin (the authors')
@@ -69,6 +71,9 @@ optim:
     yaw_z_offset: 3.0
     inbatch_negative_weight: 0.5  # cross pairs of a batch known not to overlap (circular)
     inbatch_min_distance_m: 150.0 # ... from other sequences or sensors this far apart
+    descriptor_weight: 1.0        # InfoNCE of the global descriptors over the batch
+    descriptor_temperature: 0.1
+    descriptor_min_overlap: 0.3   # positives: pairs with more ground-truth overlap
 
 runtime:
   device: auto          # auto (CUDA when present) / cpu / cuda
@@ -79,8 +84,9 @@ runtime:
   checkpoint_every_steps: 200  # also at every validation and when stopping
   max_steps: null       # stop after this many steps in total
   max_minutes: null     # stop after this much wall time (leaves room for validation)
-  best_metric: retrieval_auc  # best.pt by: retrieval_auc, retrieval_recall_at_1, auc,
-                              # f1_max, overlap_mae or yaw_error_mean_deg
+  best_metric: retrieval_auc  # best.pt by: retrieval_auc, retrieval_recall_at_1,
+                              # retrieval_two_stage_auc, auc, f1_max, overlap_mae or
+                              # yaw_error_mean_deg
   loop_threshold: 0.3   # a pair with more ground-truth overlap is a true loop
 
 init_weights: null      # start from this checkpoint (e.g. from `overlapnet convert-keras`)

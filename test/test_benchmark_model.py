@@ -1,17 +1,19 @@
 """
-Speed of the reference and fast paths: leg per scan, heads per candidate pair.
+Speed of the networks: the circular default against the paper's network (the first shipped one).
 
-Opt-in: ``pytest -m benchmark -s test/test_benchmark_model.py``. Prints two tables, best of a
-few runs each: wall-clock time on 2 threads (targets: <= 5 ms per scan for the leg, <= 10 ms
-per candidate pair for the heads), and CPU time on 1 thread, which other processes on a
-shared machine hardly disturb (time spent descheduled is not counted).
+Opt-in: ``pytest -m benchmark -s test/test_benchmark_model.py``. In one run, on the same
+machine: the leg per scan and the heads per candidate pair of both architectures through
+``FastOverlapNet`` (what the detector and the evaluator run), and the paper network's eager
+reference heads. Two tables, best of a few runs each: wall-clock time on 2 threads (targets:
+<= 5 ms per scan for the leg, <= 10 ms per candidate pair for the heads) and CPU time on 1
+thread, which other processes on a shared machine hardly disturb.
 """
 
 import os
 import time
 
 from overlapnet_ros.core.network.inference import FastOverlapNet
-from overlapnet_ros.core.network.model import OverlapNet
+from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
 import pytest
 import torch
 
@@ -27,56 +29,60 @@ def _best_ms(fn, repeats: int, clock=time.perf_counter) -> float:
     return 1e3 * min(times)
 
 
-def _measure(model, fast, clock, scale: float = 1.0):
-    """Return [(stage, reference ms, fast ms)] and the total of both heads for 50 candidates."""
-    rows = []
+def _stages(fast: FastOverlapNet, clock, scale: float) -> dict:
+    """Milliseconds per scan (leg) and per candidate pair (both heads) of one network."""
+    out = {}
+    width = fast.model.config.feature_width
     with torch.no_grad():
         for batch in (1, 8):
             images = torch.rand(batch, 4, 64, 900) * 40
-            reference = _best_ms(lambda: model.embed(images), int(10 * scale), clock) / batch
-            quick = _best_ms(lambda: fast.embed(images), int(20 * scale), clock) / batch
-            rows.append((f'leg per scan, batch {batch}', reference, quick))
-        features = torch.rand(51, 128, 360)
-        query = features[0]
-        reference = _best_ms(lambda: model.delta_head(query[None], features[1:2]),
-                             int(8 * scale), clock)
-        for k, repeats in ((1, 30), (10, 8), (50, 2)):
-            quick = _best_ms(lambda: fast.overlap(query, features[1:k + 1]),
-                             max(1, int(repeats * scale)), clock) / k
-            rows.append((f'delta head per pair, K={k}', reference, quick))
-        reference = _best_ms(lambda: model.correlation_head(query[None], features[1:11]),
-                             int(10 * scale), clock) / 10
-        quick = _best_ms(lambda: fast.yaw_scores(query, features[1:11]), int(10 * scale),
-                         clock) / 10
-        rows.append(('correlation head per pair, K=10', reference, quick))
-        both = _best_ms(lambda: fast.overlap_and_yaw(query, features[1:51]), 2, clock)
-    return rows, both
+            out[f'leg per scan, batch {batch}'] = _best_ms(
+                lambda: fast.embed(images), max(2, int(10 * scale)), clock) / batch
+        features = torch.rand(51, 128, width)
+        for k, repeats in ((1, 20), (10, 6), (50, 2)):
+            out[f'heads per pair, K={k}'] = _best_ms(
+                lambda: fast.overlap_and_yaw(features[0], features[1:k + 1]),
+                max(1, int(repeats * scale)), clock) / k
+    return out
 
 
-def _print(title, rows, both):
+def _measure(clock, scale: float = 1.0):
+    torch.manual_seed(0)
+    paper = OverlapNet(ModelConfig(architecture='paper')).eval()
+    circular = OverlapNet().eval()
+    rows = {'paper (first shipped)': _stages(FastOverlapNet(paper), clock, scale),
+            'circular (default)': _stages(FastOverlapNet(circular), clock, scale)}
+    features = torch.rand(2, 128, 360)
+    with torch.no_grad():
+        eager = _best_ms(lambda: paper.heads(features[:1], features[1:]), max(2, int(4 * scale)),
+                         clock)
+    return rows, eager
+
+
+def _print(title: str, rows: dict, eager: float):
+    old, new = rows['paper (first shipped)'], rows['circular (default)']
     print(f'\n{title}')
-    print(f'{"stage":36s} {"reference ms":>13s} {"fast ms":>9s} {"ratio":>7s}')
-    for name, reference, quick in rows:
-        print(f'{name:36s} {reference:13.2f} {quick:9.2f} {reference / quick:6.1f}x')
-    print(f'{"both heads, 50 candidates (total)":36s} {"":13s} {both:9.2f}')
+    print(f'{"stage":28s} {"paper ms":>10s} {"circular ms":>12s} {"circular/paper":>15s}')
+    for stage in old:
+        ratio = new[stage] / old[stage]
+        print(f'{stage:28s} {old[stage]:10.2f} {new[stage]:12.2f} {ratio:14.2f}x')
+    print(f'{"paper heads, eager reference":28s} {eager:10.2f}')
 
 
 @pytest.mark.benchmark
-def test_benchmark_reference_vs_fast():
+def test_benchmark_circular_vs_paper_network():
     threads = torch.get_num_threads()
-    torch.manual_seed(0)
-    model = OverlapNet().eval()
-    fast = FastOverlapNet(model)
     try:
         torch.set_num_threads(2)
         load = os.getloadavg()[0]
-        wall = _measure(model, fast, time.perf_counter)
+        wall = _measure(time.perf_counter)
         _print(f'wall clock, 2 threads (load average {load:.2f} -> {os.getloadavg()[0]:.2f})',
                *wall)
         torch.set_num_threads(1)
-        cpu = _measure(model, fast, time.process_time, scale=0.5)
+        cpu = _measure(time.process_time, scale=0.5)
         _print('CPU time, 1 thread', *cpu)
     finally:
         torch.set_num_threads(threads)
-    for rows in (wall[0], cpu[0]):
-        assert all(quick < reference for _, reference, quick in rows[2:5])
+    circular = wall[0]['circular (default)']
+    assert circular['heads per pair, K=50'] < wall[0]['paper (first shipped)'][
+        'heads per pair, K=50']

@@ -96,7 +96,9 @@ def test_blocked_path_trains_under_bfloat16_autocast(kitti_input):
         loss = (overlap - 0.8).abs().mean() + torch.nn.functional.binary_cross_entropy_with_logits(
             logits.float(), torch.zeros_like(logits, dtype=torch.float32))
     loss.backward()
-    grads = {name: p.grad for name, p in model.named_parameters()}
+    # the descriptor head is not on the pair path (OverlapNet.describe)
+    grads = {name: p.grad for name, p in model.named_parameters()
+             if not name.startswith('descriptor_head.')}
     assert all(g is not None and torch.isfinite(g).all() for g in grads.values())
     assert grads['leg.layers.conv1.weight'].abs().sum() > 0
     assert grads['delta_head.conv1.weight'].abs().sum() > 0

@@ -474,3 +474,65 @@ def test_retrieval_validation_scores_the_best_candidate_per_query(tmp_path, kitt
     shuffled = dict(truth, overlap=np.where(pairs[:, 1] == 0, 0.9, 0.0))
     worse = retrieval_metrics(model, drive, drive_poses, shuffled)
     assert worse['retrieval_recall_at_1'] < 0.5
+
+
+def test_descriptor_loss_by_hand():
+    from overlapnet_ros.training.losses import descriptor_loss
+    # 3 pairs: 0 and 1 are loops, 2 is a far pair (overlap 0); cross (0, 1) is known negative
+    current = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]),
+                                            dim=1)
+    reference = torch.nn.functional.normalize(torch.tensor([[1.0, 0.2], [0.3, 1.0],
+                                                            [-1.0, 0.0]]), dim=1)
+    overlap = torch.tensor([0.8, 0.6, 0.0])
+    negatives = torch.tensor([[0, 1]])
+    config = LossConfig(descriptor_temperature=0.5)
+    got = descriptor_loss(current, reference, overlap, negatives, config).item()
+    s = (current @ reference.T / 0.5).numpy()
+    # row 0: positive (0, 0); negatives (0, 1) known, (0, 2) the far pair's reference
+    row0 = -s[0, 0] + np.log(np.exp(s[0, [0, 1, 2]]).sum())
+    # row 1: positive (1, 1); negative (1, 2) only ((1, 0) is unknown: may overlap)
+    row1 = -s[1, 1] + np.log(np.exp(s[1, [1, 2]]).sum())
+    assert got == pytest.approx((row0 + row1) / 2, rel=1e-5)
+    none = descriptor_loss(current, reference, torch.zeros(3), negatives, config)
+    assert none.item() == 0.0
+
+
+def test_descriptor_head_is_invariant_to_rolls_and_unit_length():
+    torch.manual_seed(0)
+    model = OverlapNet().eval()
+    features = torch.randn(2, 128, 450)
+    with torch.no_grad():
+        d = model.describe(features)
+        rolled = model.describe(torch.roll(features, 123, -1))
+    torch.testing.assert_close(d, rolled, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(2))
+    assert d.shape == (2, 256)
+    with pytest.raises(ValueError, match='no descriptor'):
+        OverlapNet(ModelConfig(descriptor_dim=0)).describe(features)
+
+
+def test_a_descriptor_head_starts_on_trained_legs_kept_frozen(kitti_dir, sim_prepared,
+                                                              tmp_path):
+    """init_weights without a descriptor head: the head is new, frozen parts stay as loaded."""
+    from overlapnet_ros.core.network.checkpoint import save_checkpoint
+    from overlapnet_ros.training.trainer import train
+    torch.manual_seed(1)
+    plain = OverlapNet(ModelConfig(descriptor_dim=0))
+    source = save_checkpoint(tmp_path / 'plain.pt', plain)
+    # two sequences, so that a batch has cross pairs known not to overlap (negatives)
+    config = load_config(_tiny_config(tmp_path, max_steps=3), {
+        'data.train': [str(kitti_dir), str(sim_prepared)], 'data.val': [],
+        'optim.batch_size': 4, 'init_weights': str(source),
+        'optim.frozen': ['leg', 'circular_heads'], 'data.retrieval': None})
+    torch.manual_seed(config.runtime.seed)  # what the trainer builds before loading
+    initial_head = OverlapNet(config.model).descriptor_head.state_dict()
+    result = train(config, tmp_path / 'run')
+    state = result.model.state_dict()
+    for key, value in plain.state_dict().items():
+        assert torch.equal(state[key], value), key
+    head = {k[len('descriptor_head.'):]: v for k, v in state.items()
+            if k.startswith('descriptor_head.')}
+    assert head.keys() == initial_head.keys()
+    assert not all(torch.equal(head[k], initial_head[k]) for k in head)  # it trained
+    record = json.loads((tmp_path / 'run' / 'metrics.jsonl').read_text().splitlines()[-1])
+    assert record['train_descriptor_loss'] > 0

@@ -35,7 +35,6 @@ def run(args) -> int:
     from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
     from overlapnet_ros.core.network.inference import FastOverlapNet
     from overlapnet_ros.core.images.channels import scan_input
-    from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
     from overlapnet_ros.data.scan_files import read_scan
     if args.weights is None:
         args.weights = default_weights_path()
@@ -51,11 +50,11 @@ def run(args) -> int:
         with torch.no_grad():
             overlap, logits = model(torch.from_numpy(inputs[:1]), torch.from_numpy(inputs[1:]))
         overlap = float(overlap[0])
-        yaw = float(yaw_bin_to_deg(int(logits[0].argmax()), n_bins=logits.shape[-1]))
+        yaw = float(model.yaw_deg(logits)[0])
     else:
         fast = FastOverlapNet(model)
         features = fast.embed(inputs)
         overlaps, yaws = fast.overlap_and_yaw(features[0], features[1:])
         overlap, yaw = float(overlaps[0]), float(yaws[0])
-    print(json.dumps({'overlap': round(overlap, 6), 'yaw_deg': yaw}))
+    print(json.dumps({'overlap': round(overlap, 6), 'yaw_deg': round(yaw, 3)}))
     return 0

@@ -57,6 +57,9 @@ class OptimConfig(BaseModel):
                                         description='cap on optimiser steps per epoch')
     batch_size: int = Field(8, ge=1, description='pairs per step and process')
     grad_clip: float | None = Field(None, gt=0, description='max gradient norm')
+    frozen: list[str] = Field(
+        default_factory=list, description='parameter name prefixes kept fixed, e.g. [leg, '
+        'circular_heads] to train a descriptor head alone on trained legs')
     loss: LossConfig = Field(default_factory=LossConfig)
 
 
@@ -74,7 +77,8 @@ class RuntimeConfig(BaseModel):
     max_steps: int | None = Field(None, ge=1, description='stop after this many steps')
     max_minutes: float | None = Field(None, gt=0, description='wall-clock training budget')
     best_metric: Literal['auc', 'f1_max', 'overlap_mae', 'yaw_error_mean_deg',
-                         'retrieval_auc', 'retrieval_recall_at_1'] = 'retrieval_auc'
+                         'retrieval_auc', 'retrieval_recall_at_1',
+                         'retrieval_two_stage_auc'] = 'retrieval_auc'
     loop_threshold: float = Field(0.3, ge=0, le=1, description='overlap of a true loop')
 
 

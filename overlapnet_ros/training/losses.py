@@ -77,6 +77,11 @@ class LossConfig(BaseModel):
         '(circular network; 0: off)')
     inbatch_min_distance_m: float = Field(
         150.0, gt=0, description='sensors farther apart cannot overlap (2 x GT range cap)')
+    descriptor_weight: float = Field(
+        1.0, ge=0, description='weight of the global descriptor loss (models with one)')
+    descriptor_temperature: float = Field(0.1, gt=0, description='InfoNCE temperature')
+    descriptor_min_overlap: float = Field(
+        0.3, ge=0, le=1, description='a pair with more ground-truth overlap is a positive')
 
 
 def overlap_loss(predicted: torch.Tensor, target: torch.Tensor, a: float = 0.25,
@@ -179,3 +184,33 @@ def combined_loss(overlap_pred: torch.Tensor, yaw_logits: torch.Tensor,
     l_yaw = yaw_loss(yaw_logits, yaw_deg, overlap, config)
     total = config.overlap_weight * l_overlap + config.yaw_weight * l_yaw
     return total, {'overlap': float(l_overlap.detach()), 'yaw': float(l_yaw.detach())}
+
+
+def descriptor_loss(current: torch.Tensor, reference: torch.Tensor, overlap: torch.Tensor,
+                    negatives: torch.Tensor, config: LossConfig | None = None) -> torch.Tensor:
+    """
+    Return the InfoNCE loss of the descriptors: a pair's scans nearer than known negatives.
+
+    current, reference: (B, D) unit descriptors of the B pairs' scans; overlap: (B,) labels;
+    negatives: (M, 2) index pairs (i, j) whose current i and reference j cannot overlap
+    (``step.inbatch_negatives``). A pair over ``descriptor_min_overlap`` is a positive; its
+    row's negatives are its known cross pairs and every pair of the batch without overlap.
+    Returns the mean over rows with a positive (0 attached to the graph when none has one).
+    """
+    config = config or LossConfig()
+    size = len(current)
+    similarity = current.float() @ reference.float().T / config.descriptor_temperature
+    known = torch.zeros(size, size, dtype=torch.bool, device=current.device)
+    if len(negatives):
+        known[negatives[:, 0], negatives[:, 1]] = True
+    empty = overlap <= 0.05  # far and hard-negative pairs: their reference is a negative too
+    known[:, empty] = known[:, empty] | ~torch.eye(size, dtype=torch.bool,
+                                                   device=current.device)[:, empty]
+    known[empty, empty] = True
+    positive = overlap > config.descriptor_min_overlap
+    if not bool(positive.any()):
+        return similarity.sum() * 0.0
+    eye = torch.eye(size, dtype=torch.bool, device=current.device)
+    logits = similarity.masked_fill(~(known | eye), float('-inf'))[positive]
+    target = positive.nonzero()[:, 0]
+    return F.cross_entropy(logits, target)

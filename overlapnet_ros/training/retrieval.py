@@ -10,7 +10,9 @@ scan at least ``exclude_recent`` older, thinned to ``max_candidates`` evenly by 
 ``radius_m`` and is 0 beyond (no overlap is possible past twice the ground truth's range;
 between ``radius_m`` and that, a pair over the loop threshold is rare and counts as a
 non-loop). ``retrieval_metrics`` then scores the model's best candidate per query: AUC,
-F1max and recall@1 as ``eval.metrics`` computes them, and the yaw error over true loops.
+F1max and recall@1 as ``eval.metrics`` computes them, and the yaw error over true loops;
+with a descriptor head also the descriptor alone (cosine) and the two-stage search
+(descriptor top 25, then the overlap head).
 """
 
 import math
@@ -24,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 import torch
 
 EMBED_BATCH = 16
+TWO_STAGE_K = 25  # descriptor candidates the heads score in the two-stage method
 
 
 class RetrievalConfig(BaseModel):
@@ -88,9 +91,11 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
     fast = FastOverlapNet(model)
     features = _embed_all(fast, inputs)
     known = {(int(q), int(j)): float(o) for (q, j), o in zip(truth['pairs'], truth['overlap'])}
+    descriptors = model.describe(features) if model.has_descriptor else None
     queries, databases = retrieval_database(len(inputs), config)
-    scores = np.full(len(queries), np.nan)
-    first_hit = np.full(len(queries), np.inf)
+    methods = ('heads', 'descriptor', 'two_stage') if descriptors is not None else ('heads',)
+    scores = {m: np.full(len(queries), np.nan) for m in methods}
+    first_hit = {m: np.full(len(queries), np.inf) for m in methods}
     has_loop = np.zeros(len(queries), bool)
     yaw_errors = []
     for k, (q, candidates) in enumerate(zip(queries, databases)):
@@ -98,19 +103,31 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
         gt = np.array([known.get((int(q), int(j)), 0.0) for j in candidates])
         loop = gt > config.loop_overlap
         has_loop[k] = bool(loop.any())
-        order = np.argsort(-overlap, kind='stable')
-        scores[k] = overlap[order[0]]
-        hits = np.flatnonzero(loop[order])
-        if len(hits):
-            first_hit[k] = hits[0] + 1
+        ranked = {'heads': (np.argsort(-overlap, kind='stable'), overlap)}
+        if descriptors is not None:
+            similarity = (descriptors[candidates] @ descriptors[q]).numpy()
+            by_descriptor = np.argsort(-similarity, kind='stable')
+            top = by_descriptor[:TWO_STAGE_K]
+            two_stage = top[np.argsort(-overlap[top], kind='stable')]
+            ranked['descriptor'] = (by_descriptor, similarity)
+            ranked['two_stage'] = (np.concatenate([two_stage, by_descriptor[TWO_STAGE_K:]]),
+                                   overlap)
+        for method, (order, score) in ranked.items():
+            scores[method][k] = score[order[0]]
+            hits = np.flatnonzero(loop[order])
+            if len(hits):
+                first_hit[method][k] = hits[0] + 1
         if loop.any():
             true_yaw = relative_yaw_deg(poses[q][None], poses[candidates[loop]])
             yaw_errors.append(np.abs(wrap_deg(yaw[loop] - true_yaw)))
     model.train(was_training)
-    result = summarise(scores, first_hit, has_loop, (1,))
     errors = np.concatenate(yaw_errors) if yaw_errors else np.zeros(0)
-    return {'retrieval_auc': result['auc'], 'retrieval_f1max': result['f1max'],
-            'retrieval_recall_at_1': result['recall_at_n'][0],
-            'retrieval_queries_with_loop': int(has_loop.sum()),
-            'retrieval_yaw_error_mean_deg': float(errors.mean()) if len(errors) else None,
-            'retrieval_yaw_error_median_deg': float(np.median(errors)) if len(errors) else None}
+    out = {'retrieval_queries_with_loop': int(has_loop.sum()),
+           'retrieval_yaw_error_mean_deg': float(errors.mean()) if len(errors) else None,
+           'retrieval_yaw_error_median_deg': float(np.median(errors)) if len(errors) else None}
+    for method in methods:
+        result = summarise(scores[method], first_hit[method], has_loop, (1,))
+        prefix = 'retrieval' if method == 'heads' else f'retrieval_{method}'
+        out |= {f'{prefix}_auc': result['auc'], f'{prefix}_f1max': result['f1max'],
+                f'{prefix}_recall_at_1': result['recall_at_n'][0]}
+    return out

@@ -6,6 +6,9 @@ batch under bfloat16 autocast (optional). The paper's delta head runs under auto
 its correlation head in float32 (raw dot products of 128 x 360 features, whose bfloat16
 rounding would blur the yaw peak); the circular network's heads run in float32.
 
+The global descriptor (a model with one) gets an InfoNCE loss over the batch's scans: each
+pair with overlap nearer than its known negatives (``losses.descriptor_loss``).
+
 In-batch negatives (circular network): the pairs of a batch come from different places, so
 the current scan of pair i and the reference scan of pair j != i are a free negative when
 they are known not to overlap: from different sequences, or from one sequence with sensors
@@ -15,7 +18,8 @@ farther apart than twice the ground truth's range. Their overlap loss (label 0) 
 
 import numpy as np
 from overlapnet_ros.core.network.model import OverlapNet
-from overlapnet_ros.training.losses import LossConfig, weighted_overlap_loss, yaw_loss
+from overlapnet_ros.training.losses import (descriptor_loss, LossConfig, weighted_overlap_loss,
+                                            yaw_loss)
 import torch
 from torch import nn
 
@@ -44,6 +48,7 @@ class PairForward(nn.Module):
         self.model = model
         self.bf16 = bf16
         self.blocked = blocked
+        self.descriptors = None  # (current, reference) descriptors of the last forward
 
     def forward(self, left: torch.Tensor, right: torch.Tensor,
                 cross: torch.Tensor | None = None):
@@ -59,6 +64,8 @@ class PairForward(nn.Module):
             with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.bf16):
                 features = self.model.embed(images)
             current, reference = features.float().split(len(left))
+            if self.model.has_descriptor:
+                self.descriptors = self.model.describe(features).split(len(left))
             if cross is not None and len(cross):
                 current = torch.cat([current, current[cross[:, 0]]])
                 reference = torch.cat([reference, reference[cross[:, 1]]])
@@ -106,7 +113,14 @@ def train_step(forward: nn.Module, optimizer: torch.optim.Optimizer, batch: dict
     l_yaw = yaw_loss(yaw_logits[:size], batch['yaw_deg'].to(device), overlap_true, loss_config)
     loss = loss_config.overlap_weight * l_overlap + loss_config.yaw_weight * l_yaw
     parts = {'overlap': float(l_overlap.detach()), 'yaw': float(l_yaw.detach()),
-             'cross_pairs': n_cross}
+             'cross_pairs': n_cross, 'descriptor': 0.0}
+    descriptors = getattr(forward, 'module', forward).descriptors
+    if descriptors is not None and loss_config.descriptor_weight > 0:
+        none = torch.zeros((0, 2), dtype=torch.int64, device=device)
+        l_descriptor = descriptor_loss(*descriptors, overlap_true,
+                                       cross if cross is not None else none, loss_config)
+        loss = loss + loss_config.descriptor_weight * l_descriptor
+        parts['descriptor'] = float(l_descriptor.detach())
     optimizer.zero_grad(set_to_none=True)
     parts['skipped'] = not bool(torch.isfinite(loss))
     if parts['skipped']:

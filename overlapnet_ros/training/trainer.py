@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 HIGHER_IS_BETTER = {'auc': True, 'f1_max': True, 'overlap_mae': False,
                     'yaw_error_mean_deg': False, 'retrieval_auc': True,
-                    'retrieval_recall_at_1': True}
+                    'retrieval_recall_at_1': True, 'retrieval_two_stage_auc': True}
 
 
 @dataclass
@@ -126,10 +126,20 @@ class Trainer:
         source = self.run_dir / 'last.pt' if self.resume else self.config.init_weights
         if source is not None:
             payload = read_checkpoint(source)
-            if ModelConfig.model_validate(payload['config']) != self.config.model:
+            stored = ModelConfig.model_validate(payload['config'])
+            # a network without the descriptor head may start one: the head is initialised
+            added = (not self.resume and stored.descriptor_dim == 0
+                     and stored.model_copy(update={'descriptor_dim': self.config.model.
+                                                   descriptor_dim}) == self.config.model)
+            if stored != self.config.model and not added:
                 raise ValueError(f'{source}: its model config {payload["config"]} differs '
                                  f'from the training config {self.config.model.model_dump()}')
-            model.load_state_dict(payload['state_dict'], strict=True)
+            missing, _ = model.load_state_dict(payload['state_dict'], strict=not added)
+            if added and any(not key.startswith('descriptor_head.') for key in missing):
+                raise ValueError(f'{source}: weights miss {missing}')
+        for name, parameter in model.named_parameters():
+            if any(name.startswith(prefix) for prefix in self.config.optim.frozen):
+                parameter.requires_grad_(False)
         return model.to(self.ctx.device)
 
     def _save(self, model, optimizer, state: dict, metrics=None, best=False):
@@ -149,9 +159,10 @@ class Trainer:
                   'skipped_steps': state['skipped_steps'],
                   'elapsed_s': round(time.monotonic() - self.started, 1)}
         sums = distributed.mean_over_ranks(self.ctx, [sum(x) for x in zip(*losses)]
-                                           if losses else [0.0] * 4)
+                                           if losses else [0.0] * 5)
         if losses:
-            names = ('train_loss', 'train_overlap_loss', 'train_yaw_loss', 'seconds_per_step')
+            names = ('train_loss', 'train_overlap_loss', 'train_yaw_loss',
+                     'train_descriptor_loss', 'seconds_per_step')
             record.update({name: total / len(losses) for name, total in zip(names, sums)})
         if val is not None:
             started = time.monotonic()
@@ -188,7 +199,8 @@ class Trainer:
         if ctx.distributed:
             forward = DistributedDataParallel(
                 forward, device_ids=[ctx.device] if ctx.device.type == 'cuda' else None)
-        optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
+        optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad],
+                                     lr=cfg.optim.lr)
         state = {'step': 0, 'epoch': 0, 'step_in_epoch': 0, 'best': None, 'skipped_steps': 0}
         if self.resume:
             saved = torch.load(self.run_dir / 'train_state.pt', map_location='cpu',
@@ -224,7 +236,7 @@ class Trainer:
                                          cfg.optim.grad_clip)
                 if not parts['skipped']:
                     losses.append((loss, parts['overlap'], parts['yaw'],
-                                   time.monotonic() - started))
+                                   parts.get('descriptor', 0.0), time.monotonic() - started))
                 else:
                     state['skipped_steps'] += 1
                     if ctx.is_main:

@@ -13,9 +13,10 @@ from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
 import pydantic
 import torch
 
-CHECKPOINT_VERSION = 2
-# Version 1 files predate ModelConfig.architecture; they all hold the paper's network.
-READABLE_VERSIONS = (1, 2)
+CHECKPOINT_VERSION = 3
+# Version 1 files predate ModelConfig.architecture (all hold the paper's network), version 2
+# files predate ModelConfig.descriptor_dim (none has a descriptor head).
+READABLE_VERSIONS = (1, 2, 3)
 _KEYS = {'state_dict', 'config', 'version'}
 
 
@@ -66,8 +67,10 @@ def read_checkpoint(path) -> dict:
     if payload['version'] not in READABLE_VERSIONS:
         raise ValueError(f"{path}: checkpoint version {payload['version']!r} is not supported "
                          f'(this code reads versions {list(READABLE_VERSIONS)})')
-    if payload['version'] == 1 and isinstance(payload['config'], dict):
-        payload['config'] = {'architecture': 'paper', **payload['config']}
+    if payload['version'] < 3 and isinstance(payload['config'], dict):
+        legacy = {'descriptor_dim': 0} | ({'architecture': 'paper'} if payload['version'] == 1
+                                          else {})
+        payload['config'] = legacy | payload['config']
     return payload
 
 

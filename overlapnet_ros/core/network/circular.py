@@ -101,16 +101,19 @@ def unit_columns(features: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return features.float() / (norm + eps)
 
 
-def circular_correlation(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+def circular_correlation(left: torch.Tensor, right: torch.Tensor,
+                         right_spectrum: torch.Tensor | None = None) -> torch.Tensor:
     """
     Cosine similarity of unit-column (B, C, W) volumes at every shift m, by FFT: (B, W).
 
     ``g[m] = sum_{c,w} left[c, (w + m) mod W] * right[c, w] / W``; in [-1, 1]. A right
     volume equal to the left one rolled right by k columns peaks at m = -k mod W. left may
-    have batch 1 and is broadcast.
+    have batch 1 and is broadcast; right_spectrum: ``rfft(right)`` if already computed.
     """
     width = right.shape[-1]
-    spectrum = torch.fft.rfft(left, dim=-1) * torch.fft.rfft(right, dim=-1).conj()
+    if right_spectrum is None:
+        right_spectrum = torch.fft.rfft(right, dim=-1)
+    spectrum = torch.fft.rfft(left, dim=-1) * right_spectrum.conj()
     return torch.fft.irfft(spectrum.sum(dim=1), n=width, dim=-1) / width
 
 
@@ -119,15 +122,18 @@ def shift_to_bins(g: torch.Tensor) -> torch.Tensor:
     return torch.roll(g, shifts=-(g.shape[-1] // 2), dims=-1)
 
 
-def align(right: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+def align(right: torch.Tensor, weights: torch.Tensor,
+          right_spectrum: torch.Tensor | None = None) -> torch.Tensor:
     """
     Roll (B, C, W) right volumes by (B, W) shift weights: ``sum_m weights[m] roll(right, m)``.
 
     A circular convolution along the width, by FFT; with one-hot weights at m it is
-    ``torch.roll(right, m, -1)``.
+    ``torch.roll(right, m, -1)``. right_spectrum: ``rfft(right)`` if already computed.
     """
     width = right.shape[-1]
-    spectrum = torch.fft.rfft(right, dim=-1) * torch.fft.rfft(weights, dim=-1)[:, None]
+    if right_spectrum is None:
+        right_spectrum = torch.fft.rfft(right, dim=-1)
+    spectrum = right_spectrum * torch.fft.rfft(weights, dim=-1)[:, None]
     return torch.fft.irfft(spectrum, n=width, dim=-1)
 
 
@@ -147,13 +153,14 @@ class AlignedOverlapHead(nn.Module):
         """Logits over shifts of (B, W) correlations: ``g / tau`` (tau learned)."""
         return g / self.log_temperature.exp()
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    def forward(self, left: torch.Tensor, right: torch.Tensor, g: torch.Tensor,
+                right_spectrum: torch.Tensor | None = None) -> torch.Tensor:
         """
         Overlap logit (B,) of unit-column (B, C, W) volumes with their (B, W) correlations g.
 
         left may have batch 1 (broadcast over right's batch).
         """
-        aligned = align(right, torch.softmax(self.shift_logits(g), dim=-1))
+        aligned = align(right, torch.softmax(self.shift_logits(g), dim=-1), right_spectrum)
         left = left.expand_as(aligned)
         x = torch.cat([(left - aligned).abs(), left * aligned], dim=1)
         x = F.relu(self.mix(x))
@@ -172,6 +179,7 @@ class CircularHeads(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor):
         """Overlap in [0, 1] and yaw logits of (B, C, W) left / right embeddings (float32)."""
         left, right = unit_columns(left), unit_columns(right)
-        g = circular_correlation(left, right)
-        overlap = torch.sigmoid(self.overlap_head(left, right, g))
+        right_spectrum = torch.fft.rfft(right, dim=-1)
+        g = circular_correlation(left, right, right_spectrum)
+        overlap = torch.sigmoid(self.overlap_head(left, right, g, right_spectrum))
         return overlap, shift_to_bins(self.overlap_head.shift_logits(g))

@@ -97,7 +97,7 @@ def convert_keras(path, channels=None) -> OverlapNet:
             raise ValueError(f'{path}: s_conv1 takes {in_channels} input channels; pass the '
                              'channel names explicitly')
         channels = DEFAULT_CHANNELS[in_channels]
-    config = ModelConfig(architecture='paper', channels=tuple(channels))
+    config = ModelConfig(architecture='paper', channels=tuple(channels), descriptor_dim=0)
     if config.in_channels != in_channels:
         raise ValueError(f'{path}: s_conv1 takes {in_channels} input channels, but channels '
                          f'{list(config.channels)} make {config.in_channels}')

@@ -10,7 +10,8 @@ Two architectures, recorded in every checkpoint's ``ModelConfig.architecture``:
   for the authors' Keras weights and side-by-side comparison.
 
 Both give ``embed(images) -> (B, 128, W')`` and ``heads(left, right) -> (overlap (B,), yaw
-logits (B, W'))``, the logits in the bin order of ``yaw_bins``.
+logits (B, W'))``, the logits in the bin order of ``yaw_bins``; with ``descriptor_dim`` > 0
+also ``describe(features) -> (B, D)``, the global descriptor (``descriptor.py``).
 """
 
 from typing import Literal
@@ -18,8 +19,9 @@ from typing import Literal
 import numpy as np
 from overlapnet_ros.core.images.channels import ChannelName, input_channel_count, SemanticPCA
 from overlapnet_ros.core.network import circular, paper
+from overlapnet_ros.core.network.descriptor import DescriptorHead
 from overlapnet_ros.core.network.yaw_bins import peak_bins, yaw_bin_to_deg
-from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 import torch
 from torch import nn
 
@@ -36,6 +38,7 @@ class ModelConfig(BaseModel):
     height: int = 64
     width: int = 900
     semantic_pca: SemanticPCA | None = None
+    descriptor_dim: int = Field(256, ge=0, description='global descriptor size; 0: none')
 
     @field_validator('channels')
     @classmethod
@@ -100,6 +103,9 @@ class OverlapNet(nn.Module):
         else:
             self.leg = circular.CircularLeg(self.config.in_channels)
             self.circular_heads = circular.CircularHeads(paper.FEATURE_CHANNELS)
+        if self.config.descriptor_dim:
+            self.descriptor_head = DescriptorHead(paper.FEATURE_CHANNELS,
+                                                  self.config.descriptor_dim)
 
     @property
     def is_paper(self) -> bool:
@@ -109,6 +115,17 @@ class OverlapNet(nn.Module):
     def embed(self, images: torch.Tensor) -> torch.Tensor:
         """Leg features of (B, C, H, W) images: (B, 128, W')."""
         return self.leg(images)
+
+    @property
+    def has_descriptor(self) -> bool:
+        """Whether the network has a global descriptor head."""
+        return bool(self.config.descriptor_dim)
+
+    def describe(self, features: torch.Tensor) -> torch.Tensor:
+        """Global descriptors (B, D), unit length, of (B, 128, W') leg features."""
+        if not self.has_descriptor:
+            raise ValueError('this network has no descriptor head (descriptor_dim 0)')
+        return self.descriptor_head(features)
 
     def heads(self, left: torch.Tensor, right: torch.Tensor, blocked: bool = False):
         """
