@@ -1,9 +1,9 @@
 # Parameters of the detector node (ros2 run overlapnet_ros detector --ros-args
 # --params-file config/detector.yaml). Defaults shown; each is described by
-# `ros2 param describe /detector <name>`. Short names (exclude_recent, sigma, top_k, ...) are
+# `ros2 param describe /detector <name>`. Short names (exclude_recent, gate, top_k, ...) are
 # the selector's settings; dotted names mirror DetectorConfig's sections. An empty string or
 # 0 stands for "none" where the core setting is optional (weights, persistence_dir,
-# max_candidates, cache.max_entries, odometry.internal.voxel_size_m).
+# max_candidates, cache.max_entries, cache.max_bytes, odometry.internal.voxel_size_m).
 detector:
   ros__parameters:
     # Topics, frames, QoS
@@ -31,8 +31,9 @@ detector:
     # Candidate selection (paper Sec. III-D, IV)
     odometry_source: internal            # internal (KISS-ICP) | topic | none
     exclude_recent: 100                  # scans before the query that are never candidates
-    gate: se3                            # se3 | position | none
-    sigma: 3.0                           # Mahalanobis gate radius
+    gate: position                       # position (3 dof, any heading) | se3 (eq. 16) | none
+    gate_probability: 0.997              # true matches kept: radius = chi-square quantile
+    place_radius_m: 7.5                  # scans this far apart count as the same place
     max_candidates: 0                    # at most this many gated candidates; 0: all
     mode: cov_nearest_of_top_k           # cov_nearest_of_top_k | best_overlap
     top_k: 10
@@ -59,21 +60,27 @@ detector:
       topic:                             # odometry_source: topic
         stamp_tolerance_s: 0.05
         interpolate: true
-        covariance: accumulated          # accumulated | increment | drift
-        drift_translation: 0.02          # drift model: sigma per metre travelled
-        drift_rotation_rad_per_m: 0.0002
+        covariance: accumulated          # accumulated | increment | drift (unusable: drift)
         max_messages: 10000
+      drift:                             # added to every increment: random walk per m / rad
+        translation_m_per_sqrt_m: 0.05   # sigma 0.5 m after 100 m
+        rotation_rad_per_sqrt_m: 0.0005  # 0.29 deg after 100 m
+        rotation_rad_per_sqrt_rad: 0.01  # 0.72 deg per 90 deg turn
       covariance_scale: 1.0
-      min_increment_sigmas: [0.001, 0.001, 0.001, 0.0001, 0.0001, 0.0001]
-    cache:
+      min_increment_sigmas: [0.0001, 0.0001, 0.0001, 0.00001, 0.00001, 0.00001]  # per scan
+    cache:                               # ~97 kB a cached KITTI 00 scan, with its cloud
       initial_capacity: 256
+      feature_storage: uint8             # uint8 (per-column codes) | float16
       max_entries: 0                     # 0: unbounded
+      max_bytes: 1000000000              # embeddings + stored clouds; 0: unbounded
       when_full: drop_oldest             # drop_oldest | refuse
-      keyframe_distance_m: 0.0
-      keyframe_angle_deg: 0.0
+      keyframe_distance_m: 1.0           # cache a scan when it moved 1 m ...
+      keyframe_angle_deg: 10.0           # ... or turned 10 deg since the last cached one
     verification:                        # yaw-seeded ICP
       max_range_m: 100.0
-      candidate_voxel_m: 0.25
+      candidate_voxel_m: 0.75            # stored clouds: 1.5 x the finest stage voxel
+      candidate_dtype: float16           # float16 | float32
+      query_voxel_m: 0.25
       translation_search_m: 10.0
       translation_step_m: 1.0
       stage_voxels_m: [1.0, 0.5]

@@ -3,7 +3,7 @@ Detector speed at the sensor rate: intake and search latency on a 10 Hz replay.
 
 The 10 real KITTI 00 scans (~124k points each) are replayed forth and back (0-9, 9-0, ...),
 so that after the first 100 scans (exclude_recent) every query has revisits to score and
-verify, with the node's defaults otherwise (KISS-ICP odometry, se3 gate, top_k 10). Two
+verify, with the node's defaults otherwise (KISS-ICP odometry, position gate, top_k 10). Two
 variants: in-process (the node's intake + QueueWorker, no DDS) and the node over DDS.
 Targets: intake <= 50 ms median, search <= 500 ms p95, no scan dropped at 1x.
 Run: ``pytest -m benchmark -s test/test_benchmark_detector.py``.

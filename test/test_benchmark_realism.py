@@ -82,3 +82,55 @@ def test_benchmark_realism_and_speed(kitti_dir):
           f'wall median {1e3 * np.median(seconds):.1f} ms (min {1e3 * np.min(seconds):.1f}, '
           f'max {1e3 * np.max(seconds):.1f}), CPU median {1e3 * np.median(cpu_seconds):.1f} ms')
     assert np.all(np.abs(simulated / real - 1.0) <= BAND)
+
+
+# KITTI odometry sequences 00-10 by the kind of place they drive through (KITTI's own
+# descriptions: urban, highway, residential, country roads).
+KITTI_KIND = {'00': 'urban', '01': 'highway', '02': 'urban/country', '03': 'country',
+              '04': 'country road', '05': 'residential', '06': 'residential',
+              '07': 'urban', '08': 'residential', '09': 'residential/country',
+              '10': 'country'}
+
+
+def environment_statistics(environment: str, seed: int, k: int) -> np.ndarray:
+    """Mean statistics of ``k`` evenly spaced scans of one simulated environment."""
+    from overlapnet_ros.data.simulator import parse_simulator_spec
+    sequence = SimulatedSequence(parse_simulator_spec(f'sim:{environment}:{seed}'))
+    return mean_statistics(sequence, evenly_spaced(len(sequence), k))
+
+
+def kitti_statistics(kitti_dir, name: str) -> np.ndarray:
+    """Mean statistics of the shared scans of KITTI sequence ``name`` (0, 5, 9 for 01-10)."""
+    files = sorted((kitti_dir.parent / name / 'velodyne').glob('*.bin'))
+    return np.mean([scan_statistics(read_scan(f)) for f in files], axis=0)
+
+
+@pytest.mark.benchmark
+def test_benchmark_environments_against_kitti_00_to_10(kitti_dir):
+    """
+    Every simulated environment beside every real KITTI sequence of the shared sample.
+
+    Prints one row per statistic and column per source, then which environment is nearest
+    each real sequence (mean |log ratio| over the statistics). Asserts each environment
+    lies within the span of the real sequences (widened by the band) on every statistic.
+    """
+    from overlapnet_ros.data.environments import ENVIRONMENTS
+    real = {name: kitti_statistics(kitti_dir, name) for name in KITTI_KIND}
+    simulated = {env: environment_statistics(env, 5, 10) for env in ENVIRONMENTS}
+    columns = list(simulated) + list(real)
+    print('\n' + f'{"statistic":24s}' + ''.join(f'{c:>9s}' for c in columns))
+    for row, name in enumerate(STATISTICS):
+        values = [simulated[c][row] if c in simulated else real[c][row] for c in columns]
+        print(f'{name:24s}' + ''.join(f'{v:9.0f}' if v > 1000 else f'{v:9.3f}'
+                                      for v in values))
+    for name, stats in real.items():
+        distance = {env: float(np.mean(np.abs(np.log(np.abs(s) / np.abs(stats)))))
+                    for env, s in simulated.items()}
+        best = min(distance, key=distance.get)
+        print(f'KITTI {name} ({KITTI_KIND[name]}): nearest {best} '
+              f'(mean |log ratio| {distance[best]:.3f})')
+    stacked = np.stack(list(real.values()))
+    low, high = stacked.min(axis=0) * (1 - BAND), stacked.max(axis=0) * (1 + BAND)
+    for env, stats in simulated.items():
+        outside = [n for n, s, lo, hi in zip(STATISTICS, stats, low, high) if not lo <= s <= hi]
+        assert not outside, f'{env}: outside the real KITTI span on {outside}'

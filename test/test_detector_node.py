@@ -202,15 +202,15 @@ def test_node_skips_malformed_clouds_publishes_odometry_and_closes_true_loops(
 
     Every way-back scan is a real revisit of the way out, 0.7-1.4 m from the nearest scan
     there, each cloud its own (nothing is published twice). Shipped model, default
-    min_overlap and top_k, KISS-ICP odometry (checked against the ground truth), no gate:
-    over this 10 m drive KISS-ICP's covariance is so tight that the 3-sigma gate would
-    refuse a 1 m revisit (the gate is tested in test_selector.py and on the simulator
-    below). Every loop must be true, its pose within 0.3 m / 2 deg of poses.txt's.
+    min_overlap and top_k, KISS-ICP odometry (checked against the ground truth) and the
+    default gate (position, p 0.997, 7.5 m place extent: a 1 m revisit passes however tight
+    KISS-ICP's covariance is). Every loop must be true, its pose within 0.3 m / 2 deg of
+    poses.txt's.
     """
     node, executor = ros
     log_path = tmp_path / 'node.log'
     process = start_node(log_path, f'weights:={shipped_model()}', 'diagnostics_period_s:=0.1',
-                         'exclude_recent:=3', 'gate:=none', 'cloud_reliability:=reliable')
+                         'exclude_recent:=3', 'cloud_reliability:=reliable')
     try:
         io = Listener(node)
         io.wait_ready(executor, process)
@@ -420,7 +420,7 @@ def test_loop_found_over_dds_is_a_true_loop(ros, tmp_path):
     Simulator seed 0: the revisit of scans 30-50 by scans 620-640 in the other lane (3.5 m).
 
     Ground-truth odometry for every scan 0-640 goes out on /odometry with the covariance of
-    a 0.1 m / 0.002 rad per-scan random walk (so the 3-sigma gate spans about +-7 m there);
+    a 0.1 m / 0.002 rad per-scan random walk (so the gate spans several metres there);
     only the clouds of the two stretches are published, so a revisit is 18-30 stream scans
     back: exclude_recent 10 (10 m back along the road is 30 sigma away, outside the gate),
     max_candidates 5 keep the test short. Every loop must be a true one (ground-truth
@@ -575,8 +575,8 @@ def test_params_file_lists_every_parameter_with_its_default():
         assert value == table[name].default, name
         assert table[name].description, name
     for name in ('cloud_topic', 'odometry_source', 'odometry_topic', 'loop_topic',
-                 'exclude_recent', 'sigma', 'top_k', 'min_overlap', 'mode', 'weights', 'device',
-                 'lio_sam_topic', 'persistence_dir', 'queue_size'):
+                 'exclude_recent', 'gate_probability', 'top_k', 'min_overlap', 'mode', 'weights',
+                 'device', 'lio_sam_topic', 'persistence_dir', 'queue_size'):
         assert name in params
     node, config = PARAMETERS.validate(params)
     assert config.weights is None and config.persistence_dir is None

@@ -149,12 +149,40 @@ def test_prior_ranking_gates_then_takes_the_nearest_of_the_top_k():
     # Candidates 0..4: 3 has no distance (NaN) and 4 is outside the gate.
     scoring.overlaps[0] = np.array([0.9, 0.8, 0.7, 0.6, 0.95])
     scoring.mahalanobis[0] = np.array([2.0, 0.5, 1.0, np.nan, 4.0])
-    rankings = rank_ours(scoring, SelectorConfig(sigma=3.0, top_k=2), n_keep=5)
+    selector = SelectorConfig(top_k=2)  # position gate at 0.997: radius 3.73
+    rankings = rank_ours(scoring, selector, n_keep=5)
     np.testing.assert_array_equal(rankings['ours_no_prior'].ranked[0], [4, 0, 1, 2, 3])
     # Gated: 0, 1, 2 (NaN and 4.0 are out); top 2 by overlap (0, 1) by distance, then 2.
     np.testing.assert_array_equal(rankings['ours_prior'].ranked[0], [1, 0, 2])
-    np.testing.assert_array_equal(rankings['ours_prior'].eligible[0], [0, 1, 2])
+    # Scored against every candidate, as the other methods are.
+    np.testing.assert_array_equal(rankings['ours_prior'].eligible[0], [0, 1, 2, 3, 4])
     assert rankings['ours_prior'].scores[0] == 0.8
+
+
+def test_a_true_loop_outside_the_gate_is_a_miss_of_the_prior_method():
+    """
+    Fair scoring: the prior method's recall counts every query with a true loop.
+
+    Out and back: queries 45 and 55 have true loops. The gate keeps query 45's (distance 1)
+    but not query 55's (every distance 9): 55 stays in the denominator as a miss, so the
+    prior method's recall@1 is 1/2 over the same 2 queries as the method without prior.
+    """
+    poses = _out_and_back()
+    scoring = _scoring(poses, [45, 55], 10, lambda gt: gt)
+    scoring.mahalanobis[1] = np.full(len(scoring.candidates[1]), 9.0)
+    selector = SelectorConfig()
+    rankings = rank_ours(scoring, selector, n_keep=25)
+    truth = _truth(scoring, rankings, poses)
+    metrics = {name: method_metrics(r, scoring, truth, LOOP_OVERLAP, [1, 25])
+               for name, r in rankings.items()}
+    prior, no_prior = metrics['ours_prior'], metrics['ours_no_prior']
+    assert no_prior['n_with_loop'] == prior['n_with_loop'] == 2
+    assert no_prior['recall_at_n'] == [1.0, 1.0]
+    assert prior['recall_at_n'] == [0.5, 0.5]
+    assert np.isnan(prior['scores'][1])  # nothing inside the gate: no prediction
+    assert prior['auc'] < no_prior['auc'] == 1.0
+    diagnostics = gate_diagnostics(scoring, truth, selector, LOOP_OVERLAP)
+    assert (diagnostics['queries_with_loop'], diagnostics['queries_keeping_a_loop']) == (2, 1)
 
 
 def test_ground_truth_pairs_cover_the_near_and_every_ranked_candidate():
@@ -228,11 +256,12 @@ def _two_laps(n_lap=60, radius_m=10.0):
 @pytest.mark.parametrize('gate, dof', [('se3', 6), ('position', 3)])
 def test_the_prior_gate_keeps_true_loops_at_the_calibrated_rate(gate, dof):
     # Drift odometry on two laps; the second lap's revisit of the exact same place is
-    # inside the 3-sigma gate with probability P(chi2_dof <= 9) (83 % for se3, 97 % for
-    # position), and half a lap away (20 m) never is.
+    # inside the gate with its probability (0.9 here: chi-square radius 3.26 for se3, 2.50
+    # for position; without a place extent), and half a lap away (20 m) never is.
     n_lap, queries = 60, np.array([95, 105, 119])
     gt = _two_laps(n_lap)
-    selector = SelectorConfig(gate=gate, sigma=3.0)
+    selector = SelectorConfig(gate=gate, gate_probability=0.9, place_radius_m=0.0)
+    assert selector.gate_radius == pytest.approx(np.sqrt(chi2.ppf(0.9, dof)))
     loop_d, far_d, kept = [], [], 0
     for seed in range(100):
         poses, covs = drift_odometry(gt, DriftConfig(seed=seed, translation_per_m=0.02,
@@ -250,9 +279,9 @@ def test_the_prior_gate_keeps_true_loops_at_the_calibrated_rate(gate, dof):
         kept += diagnostics['queries_keeping_a_loop']
     loop_d = np.array(loop_d)
     assert np.mean(loop_d ** 2) == pytest.approx(dof, rel=0.15)
-    assert np.mean(loop_d <= 3.0) == pytest.approx(chi2.cdf(9.0, dof), abs=0.06)
-    assert kept == int((loop_d <= 3.0).sum())
-    assert np.min(far_d) > 3.0
+    assert np.mean(loop_d <= selector.gate_radius) == pytest.approx(0.9, abs=0.06)
+    assert kept == int((loop_d <= selector.gate_radius).sum())
+    assert np.min(far_d) > selector.gate_radius
 
 
 class _ScriptedVerifier:
@@ -285,13 +314,14 @@ def test_node_loops_verify_the_ranked_gated_candidates_until_one_is_accepted():
     # 30: only 2 would be accepted, but it is third and verify_top is 2: no loop.
     # 35: the first one tried is accepted; nothing else is verified.
     verify = _ScriptedVerifier({(20, 1), (20, 4), (30, 2), (35, 0), (35, 1)})
-    selector = SelectorConfig(mode='best_overlap', sigma=3.0, min_overlap=0.3)
+    selector = SelectorConfig(mode='best_overlap', min_overlap=0.3)  # radius 3.73
     loops = node_loops(scoring, selector, 2, verify, stamps, progress=False)
     assert [(q, j) for q, j, _ in loops] == [(20, 1), (35, 0)]
     assert [c[:2] for c in verify.calls] == [(20, 0), (20, 1), (30, 0), (30, 1), (35, 0)]
     assert verify.calls[1][2] == 20.0  # seeded with the head's yaw of that candidate
     loop = loops[0][2]
-    assert (loop.t_query, loop.t_match, loop.overlap, loop.yaw_deg) == (10.0, 0.5, 0.8, 20.0)
+    # The record's yaw is the query in the match's frame: the heads' yaw negated.
+    assert (loop.t_query, loop.t_match, loop.overlap, loop.yaw_deg) == (10.0, 0.5, 0.8, -20.0)
     assert loop.pose[0, 3] == 1 and loop.fitness == pytest.approx(0.9)
     # min_overlap drops the weak ones before verification.
     verify = _ScriptedVerifier({(30, 2)})
@@ -423,8 +453,8 @@ def test_loop_metrics_agree_with_the_ground_truth_they_were_computed_from(loop_r
     # The second pass over the first block starts at scan ~55: those queries have loops.
     assert 5 <= with_loop < seq['queries']
     gate = metrics['prior_gate']
-    assert gate['queries_with_loop'] == with_loop
-    assert gate['queries_keeping_a_loop'] == prior['n_with_loop'] > 0
+    assert gate['queries_with_loop'] == with_loop == prior['n_with_loop']  # fair scoring
+    assert 0 < gate['queries_keeping_a_loop'] <= with_loop
     # recall@1 is the share of queries with a loop whose first choice is one.
     first_hit = details['ours_no_prior_first_hit']
     assert ours['recall_at_1'] == pytest.approx((first_hit == 1).sum() / with_loop)

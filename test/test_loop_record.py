@@ -1,8 +1,9 @@
 """The 48-value ``/loop_closures`` record: layout, round trip and rejection of bad input."""
 
 import numpy as np
-from overlapnet_ros.core.detection.loop_record import (FIELD_NAMES, LABEL, LoopClosure,
-                                                       RECORD_LENGTH)
+from overlapnet_ros.core.detection.loop_record import (check_label, check_pose, FIELD_NAMES, LABEL,
+                                                       LoopClosure, RECORD_LENGTH)
+from overlapnet_ros.core.geometry.rigid import ImprecisePoseWarning, orthonormality_error
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -89,3 +90,49 @@ def test_constructor_validates_pose_and_covariance():
         LoopClosure(0.0, 1.0, 0.5, 0.0, 0.5, np.eye(4), np.eye(3))
     with pytest.raises(ValueError, match='overlap is not finite'):
         LoopClosure(0.0, 1.0, np.nan, 0.0, 0.5, np.eye(4), loop.cov)
+
+
+def test_nearly_rigid_poses_are_repaired_and_wrong_ones_rejected():
+    """A pose printed with 7 digits is repaired silently, one with 4 with a warning."""
+    pose = make_loop().pose
+    printed = np.array([[float(f'{v:.7g}') for v in row] for row in pose])
+    assert orthonormality_error(printed) > 1e-8
+    repaired = check_pose(printed)
+    assert orthonormality_error(repaired) < 1e-14 and np.linalg.det(repaired[:3, :3]) > 0
+    np.testing.assert_allclose(repaired, pose, atol=1e-6)
+    coarse = np.array([[float(f'{v:.3f}') for v in row] for row in pose])
+    assert 1e-4 < orthonormality_error(coarse) < 1e-2
+    with pytest.warns(ImprecisePoseWarning, match='loop pose: rotation off orthonormal'):
+        loop = LoopClosure(0.0, 1.0, 0.5, 0.0, 0.5, coarse, np.eye(6))
+    assert orthonormality_error(loop.pose) < 1e-14
+    reflected = pose @ np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match=r'not a rigid transform \(a reflection, det -1'):
+        check_pose(reflected)
+    with pytest.raises(ValueError, match='odometry pose: not a rigid transform .*off orthonormal'):
+        check_pose(np.diag([1.02, 1.0, 1.0, 1.0]), 'odometry pose')
+    with pytest.raises(ValueError, match='non-finite'):
+        check_pose(np.where(np.eye(4) > 0, np.nan, 0.0))
+
+
+@pytest.mark.parametrize('label', ['', '   ', LABEL, ', '.join(FIELD_NAMES),
+                                   '\n'.join(FIELD_NAMES).replace('\n', ' ,\n'),
+                                   f' {LABEL} '])
+def test_a_label_with_the_field_names_is_accepted_whatever_its_whitespace(label):
+    check_label(label)
+    back = LoopClosure.from_array(make_loop().to_array(), label)
+    assert back.yaw_deg == -12.5
+
+
+@pytest.mark.parametrize('label, message', [
+    (LABEL.replace(',yaw,', ',heading,'), r"field 3 is 'heading', expected 'yaw'.*"
+                                          r'missing: yaw; unknown: heading'),
+    (','.join(FIELD_NAMES[:47]), "has 47 names.*field 47 is nothing, expected 'cov_yaw_yaw'"),
+    ('t_cur,t_prev', "has 2 names.*field 0 is 't_cur', expected 't_query'.*and 43 more"),
+    (','.join(FIELD_NAMES[:3] + FIELD_NAMES[4:5] + FIELD_NAMES[3:4] + FIELD_NAMES[5:]),
+     "field 3 is 'fitness', expected 'yaw'"),
+])
+def test_a_label_with_other_names_is_an_error_naming_the_difference(label, message):
+    with pytest.raises(ValueError, match=message):
+        check_label(label)
+    with pytest.raises(ValueError, match='do not match the /loop_closures field names'):
+        LoopClosure.from_array(make_loop().to_array(), label)

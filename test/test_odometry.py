@@ -1,16 +1,27 @@
-"""Odometry with covariance: eq. 13 against Monte Carlo, the chain, KISS-ICP, the topic source."""
+"""
+Odometry with covariance: eq. 13 against Monte Carlo, the chain, KISS-ICP, the topic source.
+
+The drift floor is per metre and per radian (standing still does not grow it, dropped scans
+do not shrink it); a topic's unusable covariances fall back to it with one warning each.
+"""
+
+import logging
 
 import numpy as np
 from overlapnet_ros.core.detection.odometry import (get_odometry, NoOdometry, OdometryConfig,
                                                     TopicOdometryConfig)
 from overlapnet_ros.core.detection.odometry.kiss import KissOdometry
-from overlapnet_ros.core.detection.odometry.topic import TopicOdometry
+from overlapnet_ros.core.detection.odometry.topic import FALLBACKS, TopicOdometry
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import (chain_increment, covariance_ros, mahalanobis,
                                                      relative_covariance)
+from overlapnet_ros.core.geometry.drift import DriftRates
 from overlapnet_ros.data.kitti import KittiSequence
 import pytest
 from scipy.spatial.transform import Rotation
+
+NO_DRIFT = DriftRates(translation_m_per_sqrt_m=0.0, rotation_rad_per_sqrt_m=0.0,
+                      rotation_rad_per_sqrt_rad=0.0)
 
 
 def _random_chain(rng, n):
@@ -129,16 +140,58 @@ def test_kiss_odometry_on_kitti_has_plausible_covariances(kitti_dir):
     traces = []
     for est in estimates[1:]:
         assert np.linalg.eigvalsh(est.increment_cov).min() > 0
+        # The drift model dominates eq. 13: 0.05 m x sqrt(step length) per axis.
+        step = np.linalg.norm(est.increment[:3, 3])
         sigma_t = np.sqrt(np.diag(est.increment_cov)[:3])
+        np.testing.assert_allclose(sigma_t, 0.05 * np.sqrt(step), rtol=0.05)
         sigma_r = np.degrees(np.sqrt(np.diag(est.increment_cov)[3:]))
-        assert np.all((sigma_t > 5e-4) & (sigma_t < 0.05)), sigma_t
         assert np.all(sigma_r < 0.5), sigma_r
         pose_cov = est.pose_covariance_ros()
         assert np.linalg.eigvalsh(pose_cov).min() > 0
         traces.append(np.trace(pose_cov))
     assert np.all(np.diff(traces) > 0)  # the pose covariance grows along the trajectory
-    sigma_x_mm = [round(1e3 * float(np.sqrt(e.increment_cov[0, 0])), 2) for e in estimates[1:]]
-    print('increment sigma x (mm):', sigma_x_mm)
+    # Eq. 13 alone is millimetres: far below KISS-ICP's real drift, hence the floor.
+    eq13 = KissOdometry(OdometryConfig(drift=NO_DRIFT, min_increment_sigmas=(0.0,) * 6))
+    eq13_estimates = [eq13.update(seq[i], seq.timestamps[i]) for i in range(3)]
+    sigma_x_mm = 1e3 * np.sqrt(eq13_estimates[-1].increment_cov[0, 0])
+    print(f'eq. 13 increment sigma x: {sigma_x_mm:.2f} mm')
+    assert 0.01 < sigma_x_mm < 10.0
+
+
+def _position_sigma_m(estimate):
+    """Largest position sigma (m) of a pose's covariance, in its own frame: the gate's size."""
+    body = lie.world_to_body(estimate.cumulative_cov, estimate.pose)
+    return float(np.sqrt(np.linalg.eigvalsh(body[:3, :3]).max()))
+
+
+def test_kiss_floor_is_per_metre_standing_still_and_dropped_scans(kitti_dir):
+    """
+    KITTI 00 scans 0-9 (6.8 m) with KISS-ICP: all, every other one, then standing still.
+
+    The floor grows with the distance travelled, so processing half the scans gives the
+    same covariance at scan 9, and ten more scans of a robot standing at scan 9 add next to
+    nothing; a per-scan floor (the old ``min_increment_sigmas`` alone) grows by ~40 % there.
+    """
+    seq = KittiSequence(kitti_dir)
+    scans = [seq[i] for i in range(len(seq))]
+
+    def last(order, config=OdometryConfig()):
+        odom = KissOdometry(config)
+        return [odom.update(scans[i], 0.1 * k) for k, i in enumerate(order)][-1]
+
+    every = _position_sigma_m(last(range(10)))
+    dropped = _position_sigma_m(last([0, 2, 4, 6, 8, 9]))
+    standing = _position_sigma_m(last(list(range(10)) + [9] * 10))
+    per_scan = OdometryConfig(drift=NO_DRIFT, min_increment_sigmas=(0.05,) * 3 + (5e-4,) * 3)
+    per_scan_every = _position_sigma_m(last(range(10), per_scan))
+    per_scan_standing = _position_sigma_m(last(list(range(10)) + [9] * 10, per_scan))
+    print(f'position sigma at scan 9: {every:.4f} m, every other scan {dropped:.4f} m, '
+          f'after 10 scans standing {standing:.4f} m; per-scan floor: {per_scan_every:.4f} '
+          f'-> {per_scan_standing:.4f} m')
+    assert every == pytest.approx(0.05 * np.sqrt(6.8), rel=0.05)
+    assert 0.99 * every <= dropped <= 1.05 * every
+    assert every <= standing <= 1.01 * every
+    assert per_scan_standing > 1.3 * per_scan_every
 
 
 def _planar_track(n, rate_hz=100.0):
@@ -152,7 +205,8 @@ def _planar_track(n, rate_hz=100.0):
 def test_topic_odometry_matches_and_interpolates_stamps():
     stamps, poses = _planar_track(101)
     sigma = np.diag([0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3]) ** 2
-    topic = TopicOdometry(OdometryConfig(source='topic', min_increment_sigmas=(1e-9,) * 6))
+    topic = TopicOdometry(OdometryConfig(source='topic', min_increment_sigmas=(1e-9,) * 6,
+                                         drift=NO_DRIFT))
     for s, p in zip(stamps, poses):
         assert topic.add_message(s, p, sigma * (1 + 10 * s))
     assert not topic.add_message(stamps[50], poses[50], sigma)  # out of order: refused
@@ -175,11 +229,11 @@ def test_topic_odometry_matches_and_interpolates_stamps():
     np.testing.assert_allclose(near.increment, lie.inverse(est.pose) @ near.pose, atol=1e-12)
 
 
-def test_topic_increment_mode_equals_the_chain_and_zero_covariance_uses_drift():
+def test_topic_increment_mode_equals_the_chain():
     stamps, poses = _planar_track(21, rate_hz=10.0)
     step = np.diag([0.02, 0.01, 0.01, 1e-3, 1e-3, 2e-3]) ** 2
     floor = (1e-4,) * 6
-    config = OdometryConfig(source='topic', min_increment_sigmas=floor,
+    config = OdometryConfig(source='topic', min_increment_sigmas=floor, drift=NO_DRIFT,
                             topic=TopicOdometryConfig(covariance='increment'))
     topic = get_odometry(config)
     assert isinstance(topic, TopicOdometry)
@@ -191,13 +245,93 @@ def test_topic_increment_mode_equals_the_chain_and_zero_covariance_uses_drift():
         expected = chain_increment(expected, poses[k], step + np.diag(np.square(floor)))
     np.testing.assert_allclose(last.cumulative_cov, expected, rtol=1e-12)
     assert np.all(first.cumulative_cov == 0)
-    # All-zero covariance: the drift model, 2 % of the 1 m steps.
-    drift = TopicOdometry(OdometryConfig(source='topic', min_increment_sigmas=(1e-9,) * 6))
-    for s, p in zip(stamps[:2], poses[:2]):
-        drift.add_message(s, p, np.zeros((6, 6)))
-    drift.update(None, stamps[0])
-    est = drift.update(None, stamps[1])
-    assert np.sqrt(est.increment_cov[0, 0]) == pytest.approx(0.02 * 1.0, rel=1e-3)
+    assert not topic.stats.covariance_fallbacks
+
+
+def _fallback_covariances(kind, n):
+    """Return n message covariances of one unusable kind (or None)."""
+    sigma = np.diag([0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3]) ** 2
+    if kind == 'missing':
+        return [None] * n
+    if kind == 'zero':
+        return [np.zeros((6, 6))] * n
+    if kind == 'non_finite':
+        return [np.full((6, 6), np.nan)] * n
+    if kind == 'not_psd':
+        return [-sigma] * n
+    if kind == 'constant':
+        return [sigma] * n
+    return [sigma * (n + 1 - k) for k in range(n)]  # shrinking
+
+
+# A constant or shrinking step covariance is valid in increment mode.
+@pytest.mark.parametrize('kind, mode', [(kind, mode) for kind in sorted(FALLBACKS)
+                                        for mode in ('accumulated', 'increment')
+                                        if mode == 'accumulated'
+                                        or kind not in ('constant', 'shrinking')])
+def test_unusable_topic_covariance_falls_back_to_the_drift_model_with_one_warning(
+        kind, mode, caplog):
+    stamps, poses = _planar_track(31, rate_hz=10.0)  # 1 m steps, 0.02 rad turns
+    topic = TopicOdometry(OdometryConfig(source='topic',
+                                         topic=TopicOdometryConfig(covariance=mode)))
+    with caplog.at_level(logging.WARNING):
+        for s, p, cov in zip(stamps, poses, _fallback_covariances(kind, len(stamps))):
+            assert topic.add_message(s, p, cov)
+        estimates = [topic.update(None, s) for s in stamps]
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and FALLBACKS[kind] in warnings[0].getMessage()
+    assert 'drift model' in warnings[0].getMessage()
+    assert topic.stats.covariance_fallbacks == {kind: len(stamps) - 1}
+    for est in estimates[1:]:
+        assert np.all(np.isfinite(est.increment_cov)) and np.all(np.isfinite(est.cumulative_cov))
+        assert np.linalg.eigvalsh(est.increment_cov).min() > 0
+        assert np.linalg.eigvalsh(est.cumulative_cov).min() > 0
+        # The drift model: 0.05 m per sqrt(m) of the 1 m step.
+        assert np.sqrt(est.increment_cov[0, 0]) == pytest.approx(0.05, rel=0.01)
+
+
+def test_accumulated_covariance_is_read_as_the_chain_or_as_its_growth():
+    """
+    Read a chain publisher exactly, and a linearly growing one by its growth.
+
+    A publisher that propagates along the chain as we do is reproduced exactly (from a zero
+    covariance at the start); one whose ROS-form variances just grow linearly (a common
+    simple model; its world-frame differences are indefinite) is read by that growth: no
+    fallback, the rotation variances as published, positive definite throughout.
+    """
+    poses, increments, covs = _random_chain(np.random.default_rng(5), 40)
+    cums = _cumulative(poses, covs)
+    quiet = OdometryConfig(source='topic', drift=NO_DRIFT, min_increment_sigmas=(0.0,) * 6)
+    chain = TopicOdometry(quiet)
+    for k in range(len(poses)):
+        chain.add_message(0.1 * k, poses[k], lie.world_to_ros(cums[k], poses[k]))
+    np.testing.assert_allclose(chain.update(None, 0.1 * 39).cumulative_cov, cums[39],
+                               rtol=1e-9, atol=1e-15)
+    assert not chain.stats.covariance_fallbacks
+    step = np.diag([0.1, 0.1, 0.1, 0.002, 0.002, 0.002]) ** 2
+    linear = TopicOdometry(quiet)
+    for k in range(len(poses)):
+        linear.add_message(0.1 * k, poses[k], k * step)
+    assert not linear.stats.covariance_fallbacks
+    last = linear.update(None, 0.1 * 39)
+    np.testing.assert_allclose(np.diag(last.pose_covariance_ros())[3:], 39 * step[3, 3],
+                               rtol=1e-6)
+    assert np.linalg.eigvalsh(last.cumulative_cov).min() > 0
+
+
+def test_a_growing_covariance_with_a_bad_message_keeps_the_rest():
+    stamps, poses = _planar_track(21, rate_hz=10.0)
+    sigma = np.diag([0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3]) ** 2
+    topic = TopicOdometry(OdometryConfig(source='topic', drift=NO_DRIFT))
+    for k, (s, p) in enumerate(zip(stamps, poses)):
+        cov = np.full((6, 6), np.nan) if k == 10 else sigma * (1 + k)
+        assert topic.add_message(s, p, cov)
+    assert topic.stats.covariance_fallbacks == {'non_finite': 1}
+    est = topic.update(None, stamps[5])
+    # Before the bad message, P is the message covariance (nav_msgs semantics).
+    np.testing.assert_allclose(est.pose_covariance_ros(), sigma * 6, rtol=1e-3, atol=1e-9)
+    last = topic.update(None, stamps[-1])
+    assert np.linalg.eigvalsh(last.increment_cov).min() > 0
 
 
 def test_no_odometry_source_gives_nothing():

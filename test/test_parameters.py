@@ -10,6 +10,7 @@ import array
 from typing import Literal
 
 from overlapnet_ros.core.detection.detector import DetectorConfig
+from overlapnet_ros.core.geometry.drift import DriftRates
 from overlapnet_ros.core.mapping.pose_graph import PoseGraphConfig
 from overlapnet_ros.ros import detector_parameters, pose_graph_node
 from overlapnet_ros.ros.parameters import ParameterSchema
@@ -134,6 +135,9 @@ def test_the_nodes_schemas_mirror_their_models():
     assert detector['threads'].default == 1 and 'keep_scores' not in detector
     assert set(detector_parameters.ALIASES) <= set(detector)
     graph = {spec.name: spec for spec in pose_graph_node.PARAMETERS}
-    assert set(graph) == set(PoseGraphConfig.model_fields) | set(
-        pose_graph_node.NodeConfig.model_fields)
-    assert all(spec.name == spec.path for spec in graph.values())  # flat: no aliases
+    # the pose graph's names are its config's, the drift section dotted like the detector's
+    flat = set(PoseGraphConfig.model_fields) - {'drift'}
+    drift = {f'drift.{name}' for name in DriftRates.model_fields}
+    assert set(graph) == flat | drift | set(pose_graph_node.NodeConfig.model_fields)
+    assert all(spec.name == spec.path for spec in graph.values())  # no aliases
+    assert graph['drift.translation_m_per_sqrt_m'].default == 0.05

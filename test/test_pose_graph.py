@@ -10,7 +10,8 @@ import gtsam
 import numpy as np
 from overlapnet_ros.core.detection.loop_record import LoopClosure
 from overlapnet_ros.core.geometry import lie
-from overlapnet_ros.core.mapping.pose_graph import (adjoint, PoseGraph, PoseGraphConfig,
+from overlapnet_ros.core.mapping.gtsam_tangent import adjoint
+from overlapnet_ros.core.mapping.pose_graph import (PoseGraph, PoseGraphConfig,
                                                     ros_to_tangent_covariance,
                                                     tangent_to_ros_covariance)
 from overlapnet_ros.core.mapping.trajectory import ate_rmse
@@ -178,7 +179,9 @@ def test_loops_wait_for_their_odometry_and_unknown_stamps_are_dropped():
     graph.add_odometry(0.4, se3(xyz=(1.0, 0, 0)), ODOMETRY_COV * 5)  # 0.31 goes to node 3
     assert graph.stats.as_dict() == {
         'odometry_nodes': 5, 'loops_received': 6, 'loops_added': 3, 'loops_rejected': 0,
-        'loops_dropped_unknown_stamp': 2, 'loops_invalid': 1, 'loops_pending': 0}
+        'loops_dropped_unknown_stamp': 2, 'loops_invalid': 1, 'loops_pending': 0,
+        'odometry_drift_steps': 1,  # the jump back from x = 2 m is no accumulated covariance
+        'solver_failures': 0}
     placed = sorted((r.t_query, r.t_match) for r in graph.active_loops())
     np.testing.assert_allclose(placed, [(0.29, 0.01), (0.3, 0.0), (0.31, 0.0)])
     np.testing.assert_allclose(graph.stamps, [0.0, 0.1, 0.2, 0.3, 0.4])
@@ -192,12 +195,10 @@ def test_loop_factors_become_robust_on_the_next_update(kernel):
     assert graph.add_loop(record(4, 0, se3(xyz=(0.04, 0, 0)))) == 'added'
 
     def loop_noise():
-        factors = graph._isam.getFactorsUnsafe()
-        loops = [i for i in range(factors.size()) if factors.exists(i)
-                 and isinstance(factors.at(i), gtsam.BetweenFactorPose3)
-                 and set(factors.at(i).keys()) == {0, 4}]
+        loops = [f for f in graph._isam.factors()
+                 if isinstance(f, gtsam.BetweenFactorPose3) and set(f.keys()) == {0, 4}]
         assert len(loops) == 1  # the Gaussian one is removed, not kept beside
-        return factors.at(loops[0]).noiseModel()
+        return loops[0].noiseModel()
 
     assert not isinstance(loop_noise(), gtsam.noiseModel.Robust)
     graph.add_odometry(5 * DT, se3(xyz=(0.05, 0, 0)), None)
@@ -221,8 +222,8 @@ def test_bad_odometry_raises_and_leaves_the_graph_unchanged():
         graph.add_odometry(1.0, se3(xyz=(1, 0, 0)), ODOMETRY_COV)
     with pytest.raises(ValueError, match='not a rigid transform'):
         graph.add_odometry(2.0, 2 * np.eye(4), ODOMETRY_COV)
-    with pytest.raises(ValueError, match='not positive semi-definite'):
-        graph.add_odometry(2.0, np.eye(4), -ODOMETRY_COV)
+    with pytest.raises(ValueError, match='must be 6x6'):
+        graph.add_odometry(2.0, np.eye(4), ODOMETRY_COV[:3, :3])
     assert graph.stats.odometry_nodes == 1 and len(graph.poses()) == 1
     graph.add_odometry(2.0, se3(xyz=(1, 0, 0)), 2 * ODOMETRY_COV)
     np.testing.assert_allclose(graph.latest_pose(), se3(xyz=(1, 0, 0)), atol=1e-9)
@@ -270,7 +271,8 @@ def test_odometry_covariance_modes_give_the_propagated_marginal(mode):
     for k in range(1, 30):
         step = se3(yaw=0.1, xyz=(1.0, 0.1, 0.05), pitch=0.02)
         root = np.diag([0.02, 0.02, 0.02, 0.05, 0.05, 0.05]) @ rng.normal(0, 1, (6, 6))
-        step_cov = root @ root.T / 6
+        # Conditioned within 1:1e6, so that the graph's eigenvalue floor leaves it alone.
+        step_cov = root @ root.T / 6 + np.diag([0.002 ** 2] * 3 + [0.005 ** 2] * 3)
         adj = adjoint(lie.inverse(step))
         accumulated = adj @ accumulated @ adj.T + step_cov
         pose = pose @ step

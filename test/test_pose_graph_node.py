@@ -20,8 +20,8 @@ import gtsam
 from nav_msgs.msg import Odometry, Path as PathMsg
 import numpy as np
 from overlapnet_ros.core.detection.loop_record import LoopClosure
-from overlapnet_ros.core.mapping.pose_graph import (adjoint, PoseGraphConfig,
-                                                    tangent_to_ros_covariance)
+from overlapnet_ros.core.mapping.gtsam_tangent import adjoint, tangent_to_ros_covariance
+from overlapnet_ros.core.mapping.pose_graph import PoseGraphConfig
 from overlapnet_ros.core.mapping.trajectory import ate_rmse, read_kitti, read_tum
 from overlapnet_ros.ros.messages import (loop_closure_to_message, matrix_to_pose, path_to_arrays,
                                          pose_to_matrix, seconds_to_stamp, stamp_to_seconds)
@@ -90,19 +90,20 @@ def loop_message(gt, query, match, stamp_match=None, rel=None):
         LoopClosure(T0 + 0.1 * query, t_match, 0.7, 0.0, 0.9, rel, LOOP_COV))
 
 
-def node_env():
-    return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+def node_env(domain=DOMAIN):
+    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                 AMENT_PREFIX_PATH=sys.prefix, PYTHONUNBUFFERED='1')
 
 
-def start_node(log_path, *params):
+def start_node(log_path, *params, domain=DOMAIN):
     """Start the node with the shipped params file and overrides; output goes to log_path."""
     args = [sys.executable, '-m', 'overlapnet_ros.ros.pose_graph_node', '--ros-args',
             '--params-file', str(ROOT / 'config' / 'pose_graph.yaml')]
     for param in params:
         args += ['-p', param]
     with open(log_path, 'w') as log:  # a file, not a pipe: a full pipe would block the node
-        return subprocess.Popen(args, env=node_env(), stdout=log, stderr=subprocess.STDOUT)
+        return subprocess.Popen(args, env=node_env(domain), stdout=log,
+                                stderr=subprocess.STDOUT)
 
 
 def stop(process, log_path, sig=signal.SIGINT):
@@ -117,11 +118,10 @@ def stop(process, log_path, sig=signal.SIGINT):
     return process.returncode, Path(log_path).read_text()
 
 
-@pytest.fixture
-def ros(monkeypatch):
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+def participant(domain=DOMAIN):
+    """Yield (node, executor) of a test participant on the domain; shut down after."""
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=DOMAIN, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(context=context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('pose_graph_test', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
@@ -129,6 +129,12 @@ def ros(monkeypatch):
     executor.shutdown()
     node.destroy_node()
     rclpy.shutdown(context=context)
+
+
+@pytest.fixture
+def ros(monkeypatch):
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    yield from participant()
 
 
 def spin_until(executor, predicate, timeout_s, what):
@@ -195,6 +201,7 @@ def test_node_corrects_drift_rejects_outliers_and_saves(ros, tmp_path):
         assert values['loops_added'] == str(len(true_queries) + 1)
         assert values['loops_dropped_unknown_stamp'] == '1'
         assert values['bad_odometry_messages'] == '1'
+        assert values['odometry_drift_steps'] == '0'  # a true accumulated covariance is used
         assert diagnostics[-1].status[0].level == b'\x01'  # WARN: bad messages were skipped
 
         path = paths[-1]

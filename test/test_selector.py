@@ -1,12 +1,14 @@
-"""Candidate selection: recency window, Mahalanobis gate, ranking."""
+"""Candidate selection: recency window, Mahalanobis gate (calibrated, place extent), ranking."""
 
 import numpy as np
-from overlapnet_ros.core.detection.feature_cache import FeatureCache
+from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
 from overlapnet_ros.core.detection.selector import (CandidateSelector, gate_candidates,
-                                                    rank_candidates, select_best, SelectorConfig)
+                                                    gate_distances, rank_candidates, select_best,
+                                                    SelectorConfig)
 from overlapnet_ros.core.geometry import lie
-from overlapnet_ros.core.geometry.covariance import chain_increment
+from overlapnet_ros.core.geometry.covariance import chain_increment, relative_covariance
 import pytest
+from scipy.stats import chi2
 import torch
 
 STEP_COV = np.diag([0.02, 0.02, 0.01, 1e-3, 1e-3, 2e-3]) ** 2  # body frame, per step
@@ -54,21 +56,85 @@ def test_recency_window_and_no_odometry_means_no_gate():
 def test_gate_matches_brute_force_chain_on_a_loop(gate_kind):
     poses, cums = _loop_trajectory()
     i = len(poses) - 1
-    config = SelectorConfig(exclude_recent=100, gate=gate_kind, sigma=3.0)
+    config = SelectorConfig(exclude_recent=100, gate=gate_kind, place_radius_m=0.0)
     gate = gate_candidates(config, i, np.arange(i + 1), poses[i], cums[i], poses, cums)
     assert 0 < len(gate.rows) < 100
-    assert np.all(np.diff(gate.mahalanobis) >= 0) and np.all(gate.mahalanobis <= 3.0)
+    dof = {'se3': 6, 'position': 3}[gate_kind]
+    assert config.gate_radius == pytest.approx(np.sqrt(chi2.ppf(0.997, dof)))
+    assert np.all(np.diff(gate.mahalanobis) >= 0)
+    assert np.all(gate.mahalanobis <= config.gate_radius)
     # Passing rows are the start of the loop (near the query), never the far side.
     assert gate.rows.max() < 50 or gate.rows.min() > 350
     assert 0 in gate.rows
     # The vectorised distances equal eq. 15 composed step by step, for passing and failing.
-    all_rows = gate_candidates(config.model_copy(update={'sigma': 1e9}), i, np.arange(i + 1),
-                               poses[i], cums[i], poses, cums)
-    lookup = dict(zip(all_rows.rows.tolist(), all_rows.mahalanobis.tolist()))
+    every = gate_distances(gate_kind, poses[i], cums[i], poses, cums)
     for j in (0, 5, 20, 150, 290):
-        assert lookup[j] == pytest.approx(_brute_force_distance(poses, j, i, gate_kind),
-                                          rel=1e-6)
-    assert lookup[150] > 3.0  # the far side of the circle
+        assert every[j] == pytest.approx(_brute_force_distance(poses, j, i, gate_kind),
+                                         rel=1e-6)
+    assert every[150] > config.gate_radius  # the far side of the circle
+    np.testing.assert_allclose(gate.mahalanobis, every[gate.rows])
+
+
+def _relative_samples(rng, n, cov):
+    """Query at the origin; n candidates whose true pose is the query's: T_ji = exp(eps)."""
+    eps = rng.multivariate_normal(np.zeros(6), cov, size=n)
+    return lie.exp(-eps), np.zeros((n, 6, 6))  # candidate poses T_j = exp(eps)^-1, P_j = 0
+
+
+@pytest.mark.parametrize('gate_kind', ['se3', 'position'])
+@pytest.mark.parametrize('probability', [0.997, 0.9])
+def test_calibrated_gate_keeps_the_configured_share_of_true_matches(gate_kind, probability):
+    """
+    Monte Carlo: a true match whose odometry error follows the chain covariance passes.
+
+    The covariance is a real chain's (100 steps of STEP_COV around the circle: position and
+    heading correlated), the query at the origin, 40,000 candidates at the query's true
+    place seen through sampled odometry errors. The share inside the gate is the configured
+    probability (chi-square radius: 4.45 for se3, 3.73 for position at 0.997), where a
+    radius of 3 would keep only P(chi2_dof <= 9): 82.6 % (se3), 97.1 % (position).
+    """
+    poses, cums = _loop_trajectory()
+    cov = relative_covariance(poses[100], cums[100], cums[:1])[0]
+    rng = np.random.default_rng(7)
+    n = 40000
+    cand_poses, cand_cums = _relative_samples(rng, n, cov)
+    config = SelectorConfig(exclude_recent=0, gate=gate_kind, gate_probability=probability,
+                            place_radius_m=0.0)
+    gate = gate_candidates(config, n, np.arange(n), np.eye(4), cov, cand_poses, cand_cums)
+    kept = len(gate.rows) / n
+    dist = gate_distances(gate_kind, np.eye(4), cov, cand_poses, cand_cums)
+    at_three = float(np.mean(dist <= 3.0))
+    print(f'{gate_kind} p={probability}: kept {kept:.4f} (radius '
+          f'{config.gate_radius:.2f}); a radius of 3 keeps {at_three:.4f}')
+    tolerance = 4 * np.sqrt(probability * (1 - probability) / n) + 1e-3
+    assert kept == pytest.approx(probability, abs=tolerance)
+    dof = {'se3': 6, 'position': 3}[gate_kind]
+    assert at_three == pytest.approx(chi2.cdf(9.0, dof), abs=0.01)
+
+
+def test_place_extent_lets_a_few_metres_pass_under_a_tiny_covariance():
+    # Millimetre odometry (1 mm, 0.01 mrad): the gate is a ~4 mm ball without a place extent.
+    cov = np.diag([1e-3] * 3 + [1e-5] * 3) ** 2
+    offsets = np.array([5.0, 7.0, 9.0])
+    cand = np.tile(np.eye(4), (3, 1, 1))
+    cand[:, 0, 3] = offsets  # the candidates 5, 7, 9 m ahead of the query
+    cand[:, :3, :3] = lie.exp(np.array([0, 0, 0, 0, 0, 0.3]))[:3, :3]  # and turned
+    default = SelectorConfig(exclude_recent=0)
+    assert default.gate == 'position' and default.place_radius_m == 7.5
+    for config, passing in ((default, [0, 1]),
+                            (default.model_copy(update={'place_radius_m': 0.0}), []),
+                            (default.model_copy(update={'gate': 'se3'}), [])):
+        gate = gate_candidates(config, 3, np.arange(3), np.eye(4), cov, cand, np.zeros((3, 6, 6)))
+        # Both inside the place radius (distance 0): the nearer in metres first.
+        assert gate.rows.tolist() == passing, config
+    # Inside the radius the distance is 0; beyond, the metres past it in sigmas (1.5 m / 1 mm).
+    dist = gate_distances('position', np.eye(4), cov, cand, np.zeros((3, 6, 6)), 7.5)
+    assert dist[0] == dist[1] == 0.0
+    assert dist[2] == pytest.approx(1.5 / 1e-3, rel=1e-3)
+    # se3 with an aligned candidate: the place extent applies to it too.
+    aligned = np.eye(4)[None].copy()
+    aligned[0, 0, 3] = 5.0
+    assert gate_distances('se3', np.eye(4), cov, aligned, np.zeros((1, 6, 6)), 7.5)[0] == 0.0
 
 
 def test_position_gate_accepts_a_reversed_revisit_that_se3_rejects():
@@ -77,6 +143,7 @@ def test_position_gate_accepts_a_reversed_revisit_that_se3_rejects():
     poses = np.tile(np.eye(4), (n, 1, 1))
     x = np.r_[np.linspace(0, 20, n // 2), np.linspace(20, 0, n // 2)]
     poses[:, 0, 3] = x
+    poses[:, 1, 3] = np.r_[np.zeros(n // 2), np.full(n // 2, 3.5)]  # back in the other lane
     poses[n // 2:, :3, :3] = lie.exp(np.array([0, 0, 0, 0, 0, np.pi]))[:3, :3]
     cums = np.zeros((n, 6, 6))
     for k in range(1, n):
@@ -88,6 +155,10 @@ def test_position_gate_accepts_a_reversed_revisit_that_se3_rejects():
         results[kind] = gate_candidates(config, i, np.arange(n), poses[i], cums[i], poses, cums)
     assert 0 in results['position'].rows
     assert 0 not in results['se3'].rows
+    # The default gate is the position gate: reverse revisits pass by default.
+    default = gate_candidates(SelectorConfig(exclude_recent=10), i, np.arange(n), poses[i],
+                              cums[i], poses, cums)
+    assert 0 in default.rows and default.mahalanobis[default.rows == 0][0] == 0.0
 
 
 def test_other_sessions_and_missing_poses_pass_ungated():
@@ -137,7 +208,8 @@ def test_ranking_modes():
 
 def test_selector_reads_a_feature_cache():
     poses, cums = _loop_trajectory()
-    cache = FeatureCache((2, 3))
+    cache = FeatureCache((2, 3), FeatureCacheConfig(keyframe_distance_m=0.0,
+                                                    keyframe_angle_deg=0.0))  # every scan
     for k in range(len(poses) - 1):
         cache.append(0.1 * k, torch.zeros(2, 3), pose=poses[k], cumulative_cov=cums[k])
     selector = CandidateSelector(SelectorConfig())
@@ -153,8 +225,6 @@ def test_selector_reads_a_feature_cache():
 
 def test_position_gate_covariance_matches_sampling():
     """The 3-dof form: the candidate's position in the query frame under T_ji exp(eps)."""
-    from overlapnet_ros.core.geometry.covariance import relative_covariance
-    from overlapnet_ros.core.detection.selector import _distances
     rng = np.random.default_rng(4)
     poses, cums = _loop_trajectory(100)
     i, j = 99, 40
@@ -164,5 +234,5 @@ def test_position_gate_covariance_matches_sampling():
     positions = lie.inverse(t_ji[None] @ lie.exp(eps))[:, :3, 3]
     empirical = np.cov(positions.T)
     d_empirical = np.sqrt(positions.mean(0) @ np.linalg.solve(empirical, positions.mean(0)))
-    d_gate = _distances('position', poses[i], cums[i], poses[j:j + 1], cums[j:j + 1])[0]
+    d_gate = gate_distances('position', poses[i], cums[i], poses[j:j + 1], cums[j:j + 1])[0]
     assert d_gate == pytest.approx(d_empirical, rel=0.05)

@@ -108,3 +108,39 @@ def test_file_formats_are_the_standard_ones(tmp_path):
         read_kitti(tmp_path / 'bad.txt')
     with pytest.raises(ValueError, match='8 values'):
         read_tum(tmp_path / 'bad.txt')
+
+
+def test_tum_quaternions_printed_with_few_digits_are_normalised(tmp_path):
+    gt = spiral(20)
+    stamps = 0.1 * np.arange(20)
+    quats = Rotation.from_matrix(gt[:, :3, :3]).as_quat()
+    rows = np.column_stack([stamps, gt[:, :3, 3], quats])
+    np.savetxt(tmp_path / 't.txt', rows, fmt='%.6g', header='t x y z qx qy qz qw')
+    _, back = read_tum(tmp_path / 't.txt')
+    assert np.abs(np.linalg.norm(rows[:, 4:], axis=1) - 1).max() < 1e-4
+    rot = back[:, :3, :3]
+    np.testing.assert_allclose(np.swapaxes(rot, 1, 2) @ rot, np.broadcast_to(np.eye(3), rot.shape),
+                               atol=1e-14)
+    np.testing.assert_allclose(back, gt, atol=1e-5)
+
+
+@pytest.mark.parametrize('line, reason', [
+    ('0.3 1 2 3 0 0 0 0', r'quaternion \[0.0, 0.0, 0.0, 0.0\] is not unit norm'),
+    ('0.3 1 2 nan 0 0 0 1', 'non-finite values'),
+    ('0.3 1 2 3 0 0 0.5 0.5', r'quaternion .* is not unit norm \(\|q\| = 0.707107\)'),
+])
+def test_a_tum_line_that_is_no_pose_is_an_error_naming_file_and_line(tmp_path, line, reason):
+    path = tmp_path / 't.txt'
+    # Line 4 counts the comment and the blank line before it.
+    path.write_text(f'# t x y z qx qy qz qw\n0.1 0 0 0 0 0 0 1\n\n{line}\n0.4 0 0 0 0 0 0 1\n')
+    with pytest.raises(ValueError, match=f'{path}, line 4: {reason}'):
+        read_tum(path)
+
+
+def test_a_kitti_line_that_is_no_pose_is_an_error_naming_file_and_line(tmp_path):
+    path = tmp_path / 'k.txt'
+    identity = '1 0 0 0 0 1 0 0 0 0 1 0'
+    path.write_text(f'{identity}\n{identity}\n0 1 0 0 1 0 0 0 0 0 1 0\n')
+    with pytest.raises(ValueError, match=f'{path}, line 3: not a rigid transform '
+                                         r'\(a reflection, det -1\)'):
+        read_kitti(path)

@@ -91,18 +91,64 @@ def test_wrong_places_are_rejected_and_counted(kitti):
     assert verifier.stats.rejected_too_few_points == 1 and verifier.stats.accepted == 0
 
 
-def test_prepared_scans_verify_alike_and_are_compact(kitti, verifier):
+def test_stored_clouds_are_compact_and_idempotent(kitti, verifier):
     prepared = verifier.prepare_scan(kitti[0])
-    assert prepared.dtype == np.float32 and prepared.nbytes < 400_000
-    assert len(verifier.prepare_scan(prepared)) == len(prepared)  # idempotent
+    assert prepared.dtype == np.float16 and prepared.nbytes < 45_000  # 0.75 m voxels
+    again = verifier.prepare_scan(prepared)
+    assert {tuple(p) for p in again.tolist()} == {tuple(p) for p in prepared.tolist()}
     yaw = float(relative_yaw_deg(kitti.poses[9], kitti.poses[0]))
     start = time.perf_counter()
     result = verifier.verify(kitti[9], prepared, yaw)
     elapsed = time.perf_counter() - start
-    print(f'verification against a prepared candidate: {1e3 * elapsed:.0f} ms, '
-          f'{len(prepared)} points, {prepared.nbytes / 1e3:.0f} kB')
+    print(f'verification against a stored candidate: {1e3 * elapsed:.0f} ms, '
+          f'{len(prepared)} points, {prepared.nbytes / 1e3:.1f} kB')
     t_err, r_err = _errors(relative_pose(kitti.poses[0], kitti.poses[9]), result.pose)
     assert result.accepted and t_err < 0.3 and r_err < 2.0
+
+
+def _decision_pairs(kitti, kitti_dir):
+    """(name, query, candidate, seed yaw): true loops, borderline and wrong places."""
+    other = {s: KittiSequence(kitti_dir.parent / s) for s in ('01', '02', '04', '05', '06',
+                                                              '07', '08')}
+    pairs = [(f'00 {q}-{c}', kitti[q], kitti[c],
+              float(relative_yaw_deg(kitti.poses[q], kitti.poses[c])))
+             for q, c in ((3, 0), (9, 0), (9, 5), (8, 1))]
+    query, pose_query = _rotated_query(kitti, 120)
+    pairs.append(('00 9-0 turned', query, kitti[0],
+                  float(relative_yaw_deg(pose_query, kitti.poses[0]))))
+    for s in ('01', '02', '04'):  # frames 9 and 0, 9-14 m apart: fitness 0.4-0.7
+        seq = other[s]
+        pairs.append((f'{s} 9-0', seq[2], seq[0],
+                      float(relative_yaw_deg(seq.poses[2], seq.poses[0]))))
+    mirrored = kitti[0].copy()
+    mirrored[:, 1] *= -1.0
+    pairs.append(('mirrored', kitti[9], mirrored, 0.0))
+    for a, b in (('01', '02'), ('05', '06'), ('07', '08')):
+        pairs.append((f'{a} vs {b}', other[a][0], other[b][0], 0.0))
+    return pairs
+
+
+def test_stored_clouds_give_the_decisions_and_poses_of_full_resolution_ones(kitti, kitti_dir):
+    """Default stored clouds (0.75 m, float16) vs the full 0.25 m float32 ones, real scans."""
+    full = Verifier(VerificationConfig(candidate_voxel_m=0.25, candidate_dtype='float32'))
+    stored = Verifier()
+    accepted = 0
+    for name, query, candidate, yaw in _decision_pairs(kitti, kitti_dir):
+        big, small = full.prepare_scan(candidate), stored.prepare_scan(candidate)
+        a, b = full.verify(query, big, yaw), stored.verify(query, small, yaw)
+        t_diff = float(np.linalg.norm(a.pose[:3, 3] - b.pose[:3, 3]))
+        r_diff = float(abs(yaw_deg(lie.inverse(a.pose) @ b.pose)))
+        print(f'{name:14s} full {big.nbytes / 1e3:3.0f} kB: {a.reason:8s} fitness '
+              f'{a.fitness:.2f} | stored {small.nbytes / 1e3:2.0f} kB: {b.reason:8s} fitness '
+              f'{b.fitness:.2f} | pose {1e2 * t_diff:.2f} cm, {r_diff:.3f} deg')
+        assert a.accepted == b.accepted and a.reason == b.reason, name
+        if a.accepted:
+            accepted += 1
+            assert t_diff < 0.03 and r_diff < 0.1, name
+            assert abs(a.fitness - b.fitness) < 0.03 and abs(a.rmse - b.rmse) < 0.01, name
+    # the true loops but 02 (ICP slides 5 m off there, with the old verifier too); the rest
+    # are rejected by both
+    assert accepted == 7
 
 
 def test_module_level_verify_on_a_near_pair(kitti):

@@ -16,9 +16,6 @@ import numpy as np
 from tqdm import tqdm
 
 
-DRIFT_FLOOR = (0.05, 0.05, 0.02, 0.0005, 0.0005, 0.002)  # x y z m, roll pitch yaw rad
-
-
 class _Recorded:
     """A sequence whose scans are kept in memory as they are first read (for ground truth)."""
 
@@ -110,16 +107,13 @@ def run(args) -> int:
     print(f'[2/5] ground truth: {len(truth_queries)} scans revisit a place seen >= '
           f'{args.exclude_recent} scans earlier (overlap > 0.3)')
 
-    # KISS-ICP's eq. 13 covariances are tiny (its drift here is ~0.2 m over 933 m, but the
-    # residuals say millimetres), so a 3-sigma gate on them admits almost nothing; the
-    # floor below models a 5 cm / 0.1 deg per-scan drift instead. max_candidates (nearest
-    # in the gate), one ICP try per scan and a long queue let the search keep up with the
-    # replay: the internal odometry runs in the search, and a dropped scan leaves it a gap.
+    # The gate and the odometry's drift model are the shipped defaults (config/detector.yaml).
+    # max_candidates (nearest in the gate), one ICP try per scan and a long queue let the
+    # search keep up with the replay: the internal odometry runs in the search, and a
+    # dropped scan leaves it a gap.
     params = {'weights': str(weights), 'cloud_reliability': 'reliable',
-              'exclude_recent': args.exclude_recent, 'gate': args.gate,
-              'sigma': args.sigma, 'threads': 1, 'max_candidates': args.max_candidates,
-              'verify_top': 1, 'queue_size': 100,
-              'odometry.min_increment_sigmas': list(DRIFT_FLOOR)}
+              'exclude_recent': args.exclude_recent, 'threads': 1,
+              'max_candidates': args.max_candidates, 'verify_top': 1, 'queue_size': 100}
     print(f'[3/5] replaying the bag at {args.rate}x into the detector and pose_graph nodes '
           f'(logs in {out})')
     run_result = run_nodes_on_bag(out / 'bag', out, params, args.rate, len(sequence))
@@ -192,8 +186,6 @@ def register(subparsers):
     parser.add_argument('--rate', type=float, default=0.5, help='replay rate')
     parser.add_argument('--weights', help='checkpoint (default: the shipped model)')
     parser.add_argument('--exclude-recent', type=int, default=100)
-    parser.add_argument('--gate', default='position', choices=('se3', 'position', 'none'))
-    parser.add_argument('--sigma', type=float, default=3.0)
     parser.add_argument('--max-candidates', type=int, default=10,
                         help='nearest gated candidates per query run through the heads')
     parser.add_argument('--radius', type=float, default=10.0,

@@ -12,6 +12,7 @@ projection, so poses and points are ready for the rest of the pipeline.
 from pathlib import Path
 
 import numpy as np
+from overlapnet_ros.core.geometry.rigid import rigid_poses
 from scipy.io import loadmat
 from scipy.spatial.transform import Rotation
 
@@ -57,9 +58,14 @@ class FordCampusSequence:
         poses, stamps = [], []
         for path in self.scan_files:
             scan = _scan_struct(path)
-            poses.append(_FLIP @ pose_from_x_wv(scan.X_wv) @ _FLIP)
+            try:
+                poses.append(_FLIP @ pose_from_x_wv(scan.X_wv) @ _FLIP)
+            except ValueError as error:
+                raise ValueError(f'{path}: {error}') from None
             stamps.append(float(np.asarray(scan.timestamp_laser).ravel()[0]) * 1e-6)
-        self.poses = np.stack(poses)
+        # Euler angles give exact rotations; the check names the file of a non-finite X_wv.
+        self.poses = rigid_poses(np.stack(poses),
+                                 lambda i: f'{self.scan_files[i]} (SCAN.X_wv)')
         self.timestamps = np.asarray(stamps)
 
     def __len__(self) -> int:

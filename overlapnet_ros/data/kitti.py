@@ -3,34 +3,49 @@
 from pathlib import Path
 
 import numpy as np
+from overlapnet_ros.core.geometry.rigid import rigid_poses
+from overlapnet_ros.core.mapping.trajectory import read_kitti
 from tqdm import tqdm
 
 
 def read_calib_tr(path) -> np.ndarray:
-    """Return the (4, 4) LiDAR-to-camera-0 transform ``Tr`` of a KITTI calib.txt."""
-    for line in Path(path).read_text().splitlines():
+    """
+    Return the (4, 4) LiDAR-to-camera-0 transform ``Tr`` of a KITTI calib.txt, as printed.
+
+    Kept exactly as read (its inverse is then exact with ``np.linalg.inv``); a ``Tr`` that is
+    no rigid transform within printing precision is a ValueError naming the file and line.
+    """
+    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
         key, _, values = line.partition(':')
         if key.strip() in ('Tr', 'Tr_velo_to_cam'):
+            where = f'{path}, line {number} ({key.strip()})'
+            try:
+                numbers = np.array(values.split(), dtype=np.float64)
+            except ValueError as error:
+                raise ValueError(f'{where}: {error}') from None
+            if numbers.size != 12:
+                raise ValueError(f'{where}: expected 12 values, got {numbers.size}')
             tr = np.eye(4)
-            tr[:3] = np.array(values.split(), dtype=np.float64).reshape(3, 4)
+            tr[:3] = numbers.reshape(3, 4)
+            rigid_poses(tr[None], lambda _: where)  # validation only: Tr stays as printed
             return tr
     raise ValueError(f'{path}: no Tr line (LiDAR to camera 0 transform)')
 
 
 def read_poses(path, tr: np.ndarray | None = None) -> np.ndarray:
     """
-    Read KITTI poses (one 3x4 row-major matrix per line, camera-0 frame).
+    Read KITTI poses (one 3x4 row-major matrix per line, camera-0 frame), made rigid.
 
-    With ``tr`` given, returns LiDAR poses ``inv(Tr) @ P @ Tr``. Returns (N, 4, 4) float64.
+    With ``tr`` given, returns LiDAR poses ``inv(Tr) @ P @ Tr``: the general inverse of the
+    printed Tr, then each product replaced by its nearest rigid transform (a conjugation by
+    a nearly rigid Tr is only nearly rigid). Returns (N, 4, 4) float64; ValueError naming the
+    file and line (1-based) for a line that is no pose (``trajectory.read_kitti``).
     """
-    values = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    if values.shape[1] != 12:
-        raise ValueError(f'{path}: expected 12 values per line, got {values.shape[1]}')
-    poses = np.tile(np.eye(4), (len(values), 1, 1))
-    poses[:, :3] = values.reshape(-1, 3, 4)
-    if tr is not None:
-        poses = np.linalg.inv(tr) @ poses @ tr
-    return poses
+    poses = read_kitti(path)
+    if tr is None:
+        return poses
+    poses = np.linalg.inv(tr) @ poses @ tr
+    return rigid_poses(poses, lambda i: f'{path}, pose {i + 1} in the LiDAR frame')
 
 
 class KittiSequence:

@@ -9,6 +9,7 @@ x, y, z, intensity) and ground-truth poses on ``/ground_truth`` as
 from pathlib import Path
 
 import numpy as np
+from overlapnet_ros.core.geometry.rigid import quaternion_rotations
 from overlapnet_ros.core.images.pointcloud import decode_pointcloud2, encode_xyzi
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
@@ -65,12 +66,19 @@ def odometry_message(pose: np.ndarray, stamp_s: float, frame_id: str = 'map',
                             child_frame_id=child_frame_id, pose=pose_msg, twist=twist)
 
 
-def pose_of_odometry(msg) -> np.ndarray:
-    """Return the (4, 4) pose of a nav_msgs/Odometry (rclpy or rosbags message)."""
+def pose_of_odometry(msg, where: str = 'odometry message') -> np.ndarray:
+    """
+    Return the (4, 4) pose of a nav_msgs/Odometry (rclpy or rosbags message).
+
+    The quaternion is normalised (``geometry.rigid.quaternion_rotations``); a non-finite pose
+    or a quaternion far from unit norm is a ValueError naming ``where``.
+    """
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
     pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
     pose[:3, 3] = [p.x, p.y, p.z]
+    if not np.all(np.isfinite(pose)):
+        raise ValueError(f'{where}: position is not finite')
+    pose[:3, :3] = quaternion_rotations([q.x, q.y, q.z, q.w], lambda _: where)[0]
     return pose
 
 
@@ -141,14 +149,15 @@ class BagSequence:
     def __init__(self, bag_path, points_topic='/points', ground_truth_topic='/ground_truth'):
         self.path = Path(bag_path)
         scans, stamps, truth = [], [], {}
-        for topic, msgtype, _, raw in iter_bag_messages(
+        for topic, msgtype, timestamp, raw in iter_bag_messages(
                 self.path, topics={points_topic, ground_truth_topic}):
             msg = TYPESTORE.deserialize_cdr(raw, msgtype)
             if topic == points_topic:
                 scans.append(decode_pointcloud2(msg).points)
                 stamps.append(stamp_of(msg))
             elif msgtype == ODOMETRY:
-                truth[round(stamp_of(msg), 6)] = pose_of_odometry(msg)
+                truth[round(stamp_of(msg), 6)] = pose_of_odometry(
+                    msg, f'{self.path}: {topic} at {stamp_of(msg):.6f} s (bag time {timestamp})')
         if not scans:
             raise ValueError(f'{self.path}: no PointCloud2 messages on {points_topic}')
         self.scans = scans

@@ -16,7 +16,12 @@ from overlapnet_ros.eval.truth import PairTruth
 
 def method_metrics(ranking: Ranking, scoring: ScoringPass, truth: PairTruth,
                    loop_overlap: float, n_values) -> dict:
-    """Compute the protocol's numbers of one method (see ``metrics.summarise``)."""
+    """
+    Compute the protocol's numbers of one method (see ``metrics.summarise``).
+
+    A query counts as having a loop when any of its candidates (``ranking.eligible``: all
+    of them, for every method) is a true loop; what a method did not rank is a miss.
+    """
     ranked_loops, has_loop = [], np.zeros(len(scoring.queries), bool)
     for k, q in enumerate(scoring.queries):
         ranked_loops.append(truth.lookup(q, ranking.ranked[k]) > loop_overlap)
@@ -73,12 +78,13 @@ def gate_diagnostics(scoring: ScoringPass, truth: PairTruth, selector: SelectorC
         loop = truth.lookup(q, cand) > loop_overlap
         if loop.any():
             with_loop += 1
-            kept += bool((dist[loop] <= selector.sigma).any())
+            kept += bool((dist[loop] <= selector.gate_radius).any())
             distances.append(dist[loop])
     d = np.concatenate(distances) if distances else np.zeros(0)
     d = d[np.isfinite(d)]
     stats = {name: float(np.percentile(d, p)) if len(d) else None
              for name, p in (('min', 0), ('median', 50), ('p90', 90))}
-    return {'gate': selector.gate, 'sigma': selector.sigma,
+    return {'gate': selector.gate, 'gate_probability': selector.gate_probability,
+            'gate_radius': selector.gate_radius, 'place_radius_m': selector.place_radius_m,
             'queries_with_loop': with_loop, 'queries_keeping_a_loop': kept,
             'true_loop_mahalanobis': stats | {'n': int(len(d))}}

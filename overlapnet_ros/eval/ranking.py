@@ -3,14 +3,16 @@ Ranking: each method's ordered candidates per query, from the scores of the pass
 
 (a) ``ours_no_prior``: by predicted overlap; (b) ``ours_prior``: the selector's gate on the
 pass's odometry (``add_prior``), then its ranking (CovNearestOfTop10); the baselines: by
-descriptor distance. Every method ranks the same candidates of the same queries.
+descriptor distance. Every method ranks the same candidates of the same queries and is
+scored against all of them: a true loop that the gate leaves out is a miss of (b), not a
+query that drops out of its recall.
 """
 
 from dataclasses import dataclass
 import time
 
 import numpy as np
-from overlapnet_ros.core.detection.selector import gate_candidates, rank_candidates, SelectorConfig
+from overlapnet_ros.core.detection.selector import gate_distances, rank_candidates, SelectorConfig
 from overlapnet_ros.eval.scoring import ScoringPass
 
 OURS = ('ours_no_prior', 'ours_prior')
@@ -22,38 +24,37 @@ class Ranking:
 
     ranked: list
     scores: np.ndarray
-    eligible: list  # per query, the candidate set the method chose from (scan indices)
+    eligible: list  # per query, the candidates it is scored against (scan indices): all
 
 
 def prior_selector(detector_config) -> SelectorConfig:
-    """Return the selector settings of (b): the configured ones, se3 gate if none is set."""
+    """Return the selector settings of (b): the configured ones, the default gate if none."""
     selector = detector_config.selector
-    return selector if selector.gate != 'none' else selector.model_copy(update={'gate': 'se3'})
+    if selector.gate != 'none':
+        return selector
+    return selector.model_copy(update={'gate': SelectorConfig.model_fields['gate'].default})
 
 
 def add_prior(scoring: ScoringPass, selector: SelectorConfig) -> None:
     """
     Fill ``scoring.mahalanobis``: each candidate's distance along the odometry chain.
 
-    The selector's own gate function (its gate type, eq. 16 for 'se3'), without a radius, on
-    the poses and cumulative covariances of the pass.
+    The selector's own distance (``selector.gate_distances``: its gate type and place
+    radius), without the gate radius, on the poses and cumulative covariances of the pass.
     """
-    every = selector.model_copy(update={'sigma': float('inf'), 'max_candidates': None,
-                                        'exclude_recent': 0})
     scoring.mahalanobis = []
     for q, cand in zip(scoring.queries, scoring.candidates):
         dist = np.full(len(cand), np.nan)
         if len(cand):
-            gate = gate_candidates(every, int(q), cand, scoring.poses[q],
-                                   scoring.covariances[q], scoring.poses[cand],
-                                   scoring.covariances[cand])
-            dist[gate.rows] = gate.mahalanobis
+            dist = gate_distances(selector.gate, scoring.poses[q], scoring.covariances[q],
+                                  scoring.poses[cand], scoring.covariances[cand],
+                                  selector.place_radius_m)
         scoring.mahalanobis.append(dist)
 
 
 def gated_positions(scoring: ScoringPass, k: int, selector: SelectorConfig) -> np.ndarray:
     """Positions into query k's candidates inside the prior gate (``add_prior`` first)."""
-    return np.flatnonzero(scoring.mahalanobis[k] <= selector.sigma)
+    return np.flatnonzero(scoring.mahalanobis[k] <= selector.gate_radius)
 
 
 def rank_ours(scoring: ScoringPass, selector: SelectorConfig, n_keep: int) -> dict:
@@ -61,7 +62,8 @@ def rank_ours(scoring: ScoringPass, selector: SelectorConfig, n_keep: int) -> di
     Rankings of (a) no prior (overlap order) and (b) the gate + the configured ranking.
 
     (b) orders the gated candidates as the node does with min_overlap 0 (CovNearestOfTop10:
-    the top_k overlaps by Mahalanobis distance), then the other gated ones by overlap.
+    the top_k overlaps by Mahalanobis distance), then the other gated ones by overlap; the
+    candidates outside the gate are never ranked, but (b) is scored against all of them.
     """
     out = {name: Ranking([], np.full(len(scoring.queries), np.nan), []) for name in OURS}
     for k, (cand, overlap) in enumerate(zip(scoring.candidates, scoring.overlaps)):
@@ -79,7 +81,7 @@ def rank_ours(scoring: ScoringPass, selector: SelectorConfig, n_keep: int) -> di
         order_b = np.concatenate([head, rest[~np.isin(rest, head)]])
         b = out['ours_prior']
         b.ranked.append(cand[order_b[:n_keep]])
-        b.eligible.append(cand[gated])
+        b.eligible.append(cand)
         if len(order_b):
             b.scores[k] = overlap[order_b[0]]
     return out

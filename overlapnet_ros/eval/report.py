@@ -23,11 +23,13 @@ PROTOCOL = """\
   non-loops.
 - Precision-recall: the threshold sweeps each method's score (predicted overlap; minus the
   distance for the baselines). Precision = true loops / queries predicted; recall = true
-  loops / queries with a true loop among the candidates the method chooses from: all of
-  them without prior, the gated ones for the prior method. AUC: trapezoidal area under the
-  curve from (recall 0, precision 1); F1max: the best F1 on the curve.
-- Prior: the {gate} gate at {sigma} sigma of the propagated odometry covariance
-  (odometry: {odometry}), then {mode} with top_k {top_k}.
+  loops / queries with a true loop among all their candidates, the same queries for every
+  method: a true loop outside the prior's gate is a miss of the prior method. AUC:
+  trapezoidal area under the curve from (recall 0, precision 1); F1max: the best F1 on the
+  curve.
+- Prior: the {gate} gate of the propagated odometry covariance at probability {probability}
+  (Mahalanobis radius {gate_radius:.2f}, the chi-square quantile) around a {place_radius} m
+  place (odometry: {odometry}), then {mode} with top_k {top_k}.
 - Recall@N: of the queries with a true loop, the share whose N best candidates hold one;
   recall@1% uses N = {n_1pct} (1 % of the {scans} scans).
 - Yaw error: |predicted - GT yaw| (wrapped) over all computed true-loop pairs.
@@ -76,7 +78,8 @@ def write_report(path, metrics: dict, plots: list[str]) -> Path:
              f"ground-truth pairs ({seq['true_loop_pairs']} true loops).", '',
              '## Loop closure detection', ''] + method_table(metrics['methods']) + [
         '', '## Yaw, ICP, mapping', '',
-        f"- Prior gate ({gate['gate']}, {gate['sigma']} sigma): {gate['queries_keeping_a_loop']}"
+        f"- Prior gate ({gate['gate']}, p {gate['gate_probability']}, place "
+        f"{gate['place_radius_m']} m): {gate['queries_keeping_a_loop']}"
         f" of the {gate['queries_with_loop']} queries with a true loop keep one inside it; "
         'Mahalanobis distance of the true-loop pairs: median '
         f"{_number(gate['true_loop_mahalanobis']['median'], 1)}, min "
@@ -107,7 +110,9 @@ def write_report(path, metrics: dict, plots: list[str]) -> Path:
                   f"thinned evenly to at most {ev['max_candidates']}"),
         epsilon=gt['epsilon_m'], gt_range=gt['max_range_m'], loop_overlap=ev['loop_overlap'],
         radius=ev['loop_radius_m'], n_keep=max(25, seq['database_1pct']),
-        gate=prior['gate'], sigma=prior['sigma'], odometry=ev['odometry'],
+        gate=prior['gate'], probability=prior['gate_probability'],
+        gate_radius=gate['gate_radius'], place_radius=prior['place_radius_m'],
+        odometry=ev['odometry'],
         mode=prior['mode'], top_k=prior['top_k'], n_1pct=seq['database_1pct'],
         scans=seq['scans'], max_icp=ev['max_icp'])]
     lines += ['## Plots', ''] + [f'![{name}]({name})' for name in plots]

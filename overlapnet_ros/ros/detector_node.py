@@ -114,7 +114,8 @@ class DetectorNode(Node):
         c = config.selector
         self.get_logger().info(
             f'detector: {s.cloud_topic} -> {s.loop_topic}; odometry {source}, gate {c.gate} '
-            f'{c.sigma:g} sigma, {c.mode} (top {c.top_k}), exclude {c.exclude_recent} recent, '
+            f'(p {c.gate_probability:g}, place {c.place_radius_m:g} m), {c.mode} '
+            f'(top {c.top_k}), exclude {c.exclude_recent} recent, '
             f'{len(self.detector.cache)} cached scans')
 
     def _on_cloud(self, msg: PointCloud2):

@@ -15,9 +15,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 # Short ROS names for the DetectorConfig fields users set most; the rest keep dotted paths.
 ALIASES = {'odometry_source': 'odometry.source', 'exclude_recent': 'selector.exclude_recent',
-           'sigma': 'selector.sigma', 'top_k': 'selector.top_k', 'mode': 'selector.mode',
-           'min_overlap': 'selector.min_overlap', 'gate': 'selector.gate',
-           'max_candidates': 'selector.max_candidates'}
+           'gate_probability': 'selector.gate_probability',
+           'place_radius_m': 'selector.place_radius_m', 'top_k': 'selector.top_k',
+           'mode': 'selector.mode', 'min_overlap': 'selector.min_overlap',
+           'gate': 'selector.gate', 'max_candidates': 'selector.max_candidates'}
 NOT_PARAMETERS = ('keep_scores',)  # evaluation only
 # Where the node's default differs from the core's: intake and search call torch from two
 # threads at once, and a shared multi-thread pool then stalls (measured on 2 busy cores:
@@ -36,6 +37,8 @@ DESCRIPTIONS = {
                                '0: all',
     'odometry.internal.voxel_size_m': 'KISS-ICP map voxel; 0: max_range_m / 100',
     'cache.max_entries': 'bound on cached scans; 0: unbounded',
+    'cache.max_bytes': 'bound on the bytes of the cached scans, embeddings and stored clouds '
+                       '(drop_oldest / refuse past it); 0: unbounded',
     'cache.when_full': 'drop_oldest | refuse: what a full cache does with a new scan',
     'odometry.internal.deskew': "KISS-ICP deskewing with the cloud's per-point time field "
                                 '(t, time, timestamp or time_offset)',

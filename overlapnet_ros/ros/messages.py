@@ -8,11 +8,11 @@ ValueError on a malformed message so that a node can log, count and skip it.
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Pose, PoseStamped, PoseWithCovarianceStamped
+from geometry_msgs.msg import Pose, PoseStamped, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Path
 import numpy as np
-from overlapnet_ros.core.detection.loop_record import (check_covariance, LABEL, LoopClosure,
-                                                       quaternion_to_rotation, RECORD_LENGTH)
+from overlapnet_ros.core.detection.loop_record import (LABEL, LoopClosure, quaternion_to_rotation,
+                                                       RECORD_LENGTH)
 from scipy.spatial.transform import Rotation
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -50,9 +50,14 @@ def matrix_to_pose(matrix: np.ndarray) -> Pose:
 
 
 def odometry_to_arrays(msg):
-    """nav_msgs/Odometry -> (stamp s, pose (4, 4), pose covariance (6, 6), ROS order)."""
-    cov = check_covariance(np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6),
-                           'odometry covariance')
+    """
+    nav_msgs/Odometry -> (stamp s, pose (4, 4), pose covariance (6, 6), ROS order).
+
+    The covariance is passed on as it is (NaN, zero, not positive semi-definite): judging it
+    is the odometry source's job, which falls back to its drift model for that step. A bad
+    pose is a ValueError.
+    """
+    cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
     return stamp_to_seconds(msg.header.stamp), pose_to_matrix(msg.pose.pose), cov
 
 
@@ -64,6 +69,20 @@ def pose_with_covariance_message(stamp: float, frame_id: str, matrix: np.ndarray
     msg.header.frame_id = frame_id
     msg.pose.pose = matrix_to_pose(matrix)
     msg.pose.covariance = np.asarray(cov, dtype=np.float64).ravel().tolist()
+    return msg
+
+
+def transform_message(stamp: float, frame_id: str, child_frame_id: str,
+                      matrix: np.ndarray) -> TransformStamped:
+    """(4, 4) transform of ``child_frame_id`` in ``frame_id`` -> geometry_msgs/TransformStamped."""
+    msg = TransformStamped()
+    msg.header.stamp = seconds_to_stamp(stamp)
+    msg.header.frame_id, msg.child_frame_id = frame_id, child_frame_id
+    pose = matrix_to_pose(matrix)
+    t, r = msg.transform.translation, msg.transform.rotation
+    t.x, t.y, t.z = pose.position.x, pose.position.y, pose.position.z
+    r.x, r.y, r.z, r.w = (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+                          pose.orientation.w)
     return msg
 
 
@@ -107,12 +126,18 @@ def loop_closure_from_message(msg: Float64MultiArray) -> LoopClosure:
     """
     Float64MultiArray -> LoopClosure; ValueError for a bad record.
 
-    A message without layout is accepted; one whose label names other fields is not.
+    A message without layout (or with an empty label) is accepted, and so is a label with the
+    record's field names up to whitespace; a label that names other fields, or a layout size
+    other than 48, is not (``loop_record.check_label`` names the difference).
     """
-    if msg.layout.dim and msg.layout.dim[0].label not in ('', LABEL):
-        raise ValueError(f'loop record label {msg.layout.dim[0].label[:60]!r}... does not '
-                         'match the /loop_closures field names')
-    return LoopClosure.from_array(np.asarray(msg.data, dtype=np.float64))
+    label = None
+    if msg.layout.dim:
+        dim = msg.layout.dim[0]
+        if dim.size not in (0, RECORD_LENGTH):
+            raise ValueError(f'loop record layout has size {dim.size}, a loop record has '
+                             f'{RECORD_LENGTH} values')
+        label = dim.label
+    return LoopClosure.from_array(np.asarray(msg.data, dtype=np.float64), label)
 
 
 def diagnostic_status(name: str, hardware_id: str, values: dict, message: str = 'ok',

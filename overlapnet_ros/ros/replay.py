@@ -10,6 +10,8 @@ Run through ``overlapnet replay BAG`` (``overlapnet_ros.cli.replay``).
 
 import importlib
 from pathlib import Path
+import signal
+import threading
 import time
 
 from builtin_interfaces.msg import Time
@@ -31,6 +33,28 @@ def message_class(msgtype: str):
     except (ImportError, AttributeError, ValueError):
         raise ValueError(f'no Python message type {msgtype!r}: is its interface package '
                          'installed and sourced? (--topics can leave its topic out)') from None
+
+
+class _HeldInterrupt:
+    """A Ctrl-C that arrives between a publish and its count waits until both are done."""
+
+    def __init__(self):
+        self.held = self.pending = False
+
+    def handler(self, signum, frame):
+        """SIGINT: KeyboardInterrupt now, or once the held section ends."""
+        if not self.held:
+            raise KeyboardInterrupt
+        self.pending = True
+
+    def __enter__(self):
+        self.held = True
+
+    def __exit__(self, *exc):
+        self.held = False
+        if self.pending:
+            self.pending = False
+            raise KeyboardInterrupt
 
 
 def _wait_for_subscribers(publishers: dict, count: int, timeout_s: float) -> None:
@@ -85,6 +109,9 @@ def replay(bag_path, rate: float = 1.0, topics=None, clock_hz: float = 0.0,
     summary = {'bag': str(bag_path), 'rate': rate, 'messages': counts, 'loops': 0,
                'wall_s': 0.0, 'bag_s': 0.0}
     start = time.monotonic()
+    held = _HeldInterrupt()
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, held.handler) if main_thread else None
     try:
         qos = QoSProfile(depth=qos_depth, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -115,8 +142,9 @@ def replay(bag_path, rate: float = 1.0, topics=None, clock_hz: float = 0.0,
                 pacer.wait(stamp_ns, tick if clock else None)
                 if clock:
                     pacer.tick_at_stamp(stamp_ns, tick)
-                publishers[topic].publish(raw)
-                counts[topic] += 1
+                with held:  # the summary counts exactly what was published
+                    publishers[topic].publish(raw)
+                    counts[topic] += 1
                 first = stamp_ns if first is None else first
                 last = stamp_ns
             summary['loops'] += 1
@@ -132,6 +160,8 @@ def replay(bag_path, rate: float = 1.0, topics=None, clock_hz: float = 0.0,
     except KeyboardInterrupt:
         summary['interrupted'] = True
     finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
         summary['wall_s'] = summary['wall_s'] or round(time.monotonic() - start, 3)
         summary['total'] = sum(counts.values())
         report(summary)

@@ -23,6 +23,7 @@ from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCac
 from overlapnet_ros.core.detection.loop_record import LoopClosure
 from overlapnet_ros.core.detection.loops import verify_ranked
 from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig, OdometryEstimate
+from overlapnet_ros.core.detection.scan_store import ScanStore
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
 from overlapnet_ros.core.detection.verification import VerificationConfig, Verifier
 from overlapnet_ros.core.images.projection import ProjectionConfig
@@ -111,13 +112,11 @@ class _Heads:
     def match(self, query: torch.Tensor, candidates: torch.Tensor):
         if self.device == 'cpu':
             return self.fast.overlap_and_yaw(query.float(), candidates.float())
-        from overlapnet_ros.core.network.yaw_bins import yaw_bin_to_deg
         left = query.float().to(self.device)[None]
         right = candidates.float().to(self.device)
         overlap, logits = self.model.heads(left.expand(len(right), -1, -1), right,
                                            blocked=True)
-        bins = logits.argmax(-1).cpu().numpy()
-        return overlap.double().cpu().numpy(), yaw_bin_to_deg(bins, n_bins=query.shape[-1])
+        return overlap.double().cpu().numpy(), self.model.yaw_deg(logits)
 
 
 class LoopDetector:
@@ -147,11 +146,10 @@ class LoopDetector:
         directory = Path(c.persistence_dir) if c.persistence_dir else None
         if directory is not None and (directory / 'meta.npz').is_file():
             self.cache = FeatureCache.load(directory, c.cache)
-            stored = np.load(directory / 'scans.npz')
-            self.scans = {int(k): stored[k] for k in stored.files}
+            self.scans = ScanStore.load(directory, self.verifier.prepare_scan)
         else:
             self.cache = FeatureCache(shape, c.cache)
-            self.scans = {}
+            self.scans = ScanStore()
         self.n_offered = int(self.cache.scan_indices.max()) + 1 if len(self.cache) else 0
         self.counters = {'scans': 0, 'no_odometry': 0, 'gated': 0, 'evaluated': 0,
                          'loops': 0, 'rejected': 0}
@@ -222,13 +220,14 @@ class LoopDetector:
         return self.search(self.embed(points, stamp, point_times))
 
     def _remember(self, scan: EmbeddedScan, pose, cov):
-        row = self.cache.append(scan.stamp, scan.feature, pose, cov, scan_index=scan.index)
+        # Only a keyframe's cloud is prepared; its bytes count against cache.max_bytes.
+        cloud = self.verifier.prepare_scan(scan.points) if self.cache.is_keyframe(pose) else None
+        row = self.cache.append(scan.stamp, scan.feature, pose, cov, scan_index=scan.index,
+                                extra_bytes=0 if cloud is None else cloud.nbytes)
         if row is not None:
-            self.scans[scan.index] = self.verifier.prepare_scan(scan.points)
+            self.scans[scan.index] = cloud
         if len(self.scans) > len(self.cache):  # the cache dropped its oldest rows
-            live = set(self.cache.scan_indices.tolist())
-            for index in [i for i in self.scans if i not in live]:
-                del self.scans[index]
+            self.scans.retain(self.cache.scan_indices)
 
     def _count(self, result: SearchResult):
         self.counters['scans'] += 1
@@ -244,5 +243,5 @@ class LoopDetector:
             return None
         directory = Path(directory)
         self.cache.save(directory)
-        np.savez(directory / 'scans.npz', **{str(k): v for k, v in self.scans.items()})
+        self.scans.save(directory)
         return directory

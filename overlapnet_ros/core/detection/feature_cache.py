@@ -1,11 +1,14 @@
 """
 The feature cache: leg embeddings of past scans with their stamps, poses and covariances.
 
-Embeddings live as float16 rows of one preallocated torch tensor (capacity doubles), so the
-candidates of a query are a slice or an index_select, never a re-stack. A bound with an
-explicit policy keeps memory finite; ``save``/``load`` let a restarted node resume.
-Entries appended after a ``load`` belong to a new session: their odometry frame is not the
-old one, so the selector does not gate across sessions.
+Embeddings live as rows of preallocated torch tensors (capacity doubles), uint8 per column
+by default (``feature_codec``, half of float16), so the candidates of a query are one
+index_select and a decode, never a re-stack. A keyframe rule keeps a scan only when the
+sensor moved or turned enough; a bound on entries and on bytes (the caller reports the bytes
+it keeps beside each entry, e.g. the stored cloud) with an explicit policy keeps memory
+finite; ``save``/``load`` let a restarted node resume. Entries appended after a ``load``
+belong to a new session: their odometry frame is not the old one, so the selector does not
+gate across sessions.
 """
 
 from dataclasses import asdict, dataclass
@@ -15,29 +18,37 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
+from overlapnet_ros.core.detection.feature_codec import FeatureCodec, FeatureStorage
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.poses import rotation_angle_deg
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: named row tensors (feature_codec) and extra bytes; 1: one fp16 tensor
 _FEATURES_FILE, _META_FILE = 'features.pt', 'meta.npz'
+_META = ('_stamps', '_poses', '_covs', '_scan_indices', '_sessions', '_extra_bytes')
 
 
 class FeatureCacheConfig(BaseModel):
-    """Capacity, bound, keyframe rule."""
+    """Storage, bounds, keyframe rule."""
 
     model_config = ConfigDict(extra='forbid')
 
     initial_capacity: int = Field(256, gt=0, description='rows preallocated; doubles when full')
+    feature_storage: FeatureStorage = Field(
+        'uint8', description='uint8: per-column affine codes (half of float16, heads agree '
+        'to ~1e-3 in overlap); float16: as the leg computed them')
     max_entries: Optional[int] = Field(
         None, gt=0, description='bound on entries (None: unbounded); keep it above the '
         "selector's exclude_recent so that drop_oldest only drops searchable entries")
+    max_bytes: Optional[int] = Field(
+        1_000_000_000, gt=0, description='bound on the bytes of all entries, embeddings, '
+        'row metadata and what the caller keeps beside them (stored clouds); None: unbounded')
     when_full: Literal['drop_oldest', 'refuse'] = 'drop_oldest'
     keyframe_distance_m: float = Field(
-        0.0, ge=0, description='keep a scan when it moved this far from the last kept one')
+        1.0, ge=0, description='keep a scan when it moved this far from the last kept one')
     keyframe_angle_deg: float = Field(
-        0.0, ge=0, description='... or turned this much; both 0: keep every scan')
+        10.0, ge=0, description='... or turned this much; both 0: keep every scan')
 
 
 @dataclass
@@ -53,34 +64,38 @@ class FeatureCacheStats:
 
 class FeatureCache:
     """
-    Embeddings (fp16) with per-entry stamp, pose, cumulative covariance, scan index, session.
+    Embeddings with per-entry stamp, pose, cumulative covariance, scan index and session.
 
-    feature_shape: shape of one embedding, e.g. (128, 360) for the leg output (C, W').
+    feature_shape: shape of one embedding, e.g. (128, 450) for the leg output (C, W').
     Row arrays (``stamps`` etc.) and ``view()`` are aligned: row r of each is entry r.
     """
 
     def __init__(self, feature_shape, config: FeatureCacheConfig | None = None):
         self.config = config or FeatureCacheConfig()
         self.feature_shape = tuple(int(s) for s in feature_shape)
+        self.codec = FeatureCodec(self.config.feature_storage, self.feature_shape)
         self.stats = FeatureCacheStats()
         self.session = 0
         self._start = self._end = 0
+        self._extra_total = 0
         self._last_kept_pose: np.ndarray | None = None
         self._allocate(self.config.initial_capacity)
 
     def _allocate(self, capacity):
         n = len(self)
-        old = getattr(self, '_features', None)
-        features = torch.empty((capacity,) + self.feature_shape, dtype=torch.float16)
+        old = getattr(self, '_rows', None)
+        rows = self.codec.allocate(capacity)
         meta = {'_stamps': np.zeros(capacity), '_poses': np.full((capacity, 4, 4), np.nan),
                 '_covs': np.full((capacity, 6, 6), np.nan),
                 '_scan_indices': np.zeros(capacity, np.int64),
-                '_sessions': np.zeros(capacity, np.int64)}
+                '_sessions': np.zeros(capacity, np.int64),
+                '_extra_bytes': np.zeros(capacity, np.int64)}
         if old is not None:
-            features[:n].copy_(old[self._start:self._end])
+            for name, tensor in rows.items():
+                tensor[:n].copy_(old[name][self._start:self._end])
             for name, array in meta.items():
                 array[:n] = getattr(self, name)[self._start:self._end]
-        self._features = features
+        self._rows = rows
         for name, array in meta.items():
             setattr(self, name, array)
         self._start, self._end = 0, n
@@ -92,23 +107,26 @@ class FeatureCache:
     @property
     def capacity(self) -> int:
         """Rows allocated."""
-        return len(self._features)
+        return len(self._stamps)
 
     @property
     def bytes_per_entry(self) -> int:
-        """Bytes of one entry: the fp16 embedding plus its row metadata."""
-        meta = sum(getattr(self, n)[0].nbytes for n in
-                   ('_stamps', '_poses', '_covs', '_scan_indices', '_sessions'))
-        return int(np.prod(self.feature_shape)) * 2 + meta
+        """Bytes of one entry in the cache: the stored embedding plus its row metadata."""
+        return self.codec.bytes_per_row + sum(getattr(self, n)[0].nbytes for n in _META)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the live entries, with the extra bytes reported for them (``max_bytes``)."""
+        return len(self) * self.bytes_per_entry + self._extra_total
 
     def view(self) -> torch.Tensor:
-        """(N, *feature_shape) float16 slice of the storage, no copy; stale after an append."""
-        return self._features[self._start:self._end]
+        """(N, *feature_shape) float32 embeddings of all entries, decoded (a copy)."""
+        return self.codec.decode({k: t[self._start:self._end] for k, t in self._rows.items()})
 
     def features(self, rows) -> torch.Tensor:
-        """(K, *feature_shape) float16 embeddings of the given rows (one gather)."""
+        """(K, *feature_shape) float32 embeddings of the given rows (one gather, decoded)."""
         rows = torch.as_tensor(np.asarray(rows, dtype=np.int64)) + self._start
-        return self._features.index_select(0, rows)
+        return self.codec.decode({k: t.index_select(0, rows) for k, t in self._rows.items()})
 
     @property
     def stamps(self) -> np.ndarray:
@@ -148,14 +166,15 @@ class FeatureCache:
                     or (c.keyframe_angle_deg > 0 and angle >= c.keyframe_angle_deg))
 
     def append(self, stamp: float, feature, pose: np.ndarray | None = None,
-               cumulative_cov: np.ndarray | None = None,
-               scan_index: int | None = None) -> int | None:
+               cumulative_cov: np.ndarray | None = None, scan_index: int | None = None,
+               extra_bytes: int = 0) -> int | None:
         """
         Offer one scan's embedding; returns its row, or None when skipped or refused.
 
         feature: tensor/array of ``feature_shape`` (a leading 1 is dropped). pose (4, 4) and
         cumulative_cov (6, 6) from the odometry, or None. scan_index defaults to the count
         of scans offered so far (so the selector's recency window counts scans, not rows).
+        extra_bytes: what the caller keeps beside this entry, counted against ``max_bytes``.
         """
         feature = torch.as_tensor(feature)
         if feature.shape != self.feature_shape and feature.shape[1:] == self.feature_shape:
@@ -167,59 +186,88 @@ class FeatureCache:
         if not self.is_keyframe(pose):
             self.stats.skipped_keyframe += 1
             return None
-        bound = self.config.max_entries
-        if bound is not None and len(self) >= bound:
-            if self.config.when_full == 'refuse':
-                self.stats.refused += 1
-                return None
-            self._start += 1
-            self.stats.dropped_oldest += 1
+        too_big = (self.config.max_bytes is not None
+                   and self.bytes_per_entry + extra_bytes > self.config.max_bytes)
+        if not too_big and self.config.when_full == 'drop_oldest':
+            self._drop_oldest_while(1, extra_bytes)
+        if too_big or self._over(1, extra_bytes):
+            self.stats.refused += 1
+            return None
         self._make_room()
         row = self._end
-        self._features[row].copy_(feature)
+        for name, value in self.codec.encode(feature).items():
+            self._rows[name][row].copy_(value)
         self._stamps[row], self._scan_indices[row], self._sessions[row] = (
             stamp, index, self.session)
         self._poses[row] = np.nan if pose is None else pose
         self._covs[row] = np.nan if cumulative_cov is None else cumulative_cov
+        self._extra_bytes[row] = extra_bytes
+        self._extra_total += int(extra_bytes)
         self._end += 1
         self.stats.appended += 1
         if pose is not None:
             self._last_kept_pose = np.array(pose, dtype=np.float64)
         return row - self._start
 
+    def _over(self, entries: int, extra_bytes: int) -> bool:
+        """Whether ``entries`` more entries with ``extra_bytes`` in all would break a bound."""
+        c = self.config
+        return ((c.max_entries is not None and len(self) + entries > c.max_entries)
+                or (c.max_bytes is not None and self.nbytes + entries * self.bytes_per_entry
+                    + extra_bytes > c.max_bytes))
+
+    def _drop_oldest_while(self, entries: int, extra_bytes: int):
+        while len(self) and self._over(entries, extra_bytes):
+            self._extra_total -= int(self._extra_bytes[self._start])
+            self._start += 1
+            self.stats.dropped_oldest += 1
+
+    def _row_bound(self) -> int | None:
+        """Most entries the bounds allow (max_bytes at the mean extra bytes so far), or None."""
+        c = self.config
+        bounds = [] if c.max_entries is None else [c.max_entries]
+        if c.max_bytes is not None:
+            mean_extra = self._extra_total // len(self) if len(self) else 0
+            bounds.append(max(1, c.max_bytes // (self.bytes_per_entry + mean_extra)))
+        return min(bounds) if bounds else None
+
     def _make_room(self):
         if self._end < self.capacity:
             return
-        bound = self.config.max_entries
+        bound = self._row_bound()
         limit = None if bound is None else bound + max(1, bound // 4)
         if self._start > 0 and (self._start >= self.capacity // 4
                                 or (limit is not None and self.capacity >= limit)):
             self._compact()
         else:
-            self._allocate(self.capacity * 2 if limit is None else min(2 * self.capacity, limit))
+            grown = 2 * self.capacity if limit is None else min(2 * self.capacity, limit)
+            self._allocate(max(grown, self.capacity + max(1, self.capacity // 4)))
 
     def _compact(self):
         """Move the live rows to the front, in chunks that never overlap their source."""
         n, start = len(self), self._start
-        for lo in range(0, n, start):
-            hi = min(lo + start, n)
-            self._features[lo:hi].copy_(self._features[start + lo:start + hi])
-        for name in ('_stamps', '_poses', '_covs', '_scan_indices', '_sessions'):
+        for tensor in self._rows.values():
+            for lo in range(0, n, start):
+                hi = min(lo + start, n)
+                tensor[lo:hi].copy_(tensor[start + lo:start + hi])
+        for name in _META:
             array = getattr(self, name)
             array[:n] = array[start:start + n].copy()
         self._start, self._end = 0, n
 
     def save(self, directory) -> Path:
-        """Write features.pt (fp16 tensor of the live rows) and meta.npz; returns the dir."""
+        """Write features.pt (the live rows' stored tensors) and meta.npz; returns the dir."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         # clone(): torch.save of a slice would write the whole preallocated storage.
-        torch.save(self.view().clone(), directory / (_FEATURES_FILE + '.tmp'))
+        rows = {k: t[self._start:self._end].clone() for k, t in self._rows.items()}
+        torch.save(rows, directory / (_FEATURES_FILE + '.tmp'))
         stats = json.dumps(asdict(self.stats))
         with open(directory / (_META_FILE + '.tmp'), 'wb') as f:
             np.savez(f, version=CACHE_VERSION, feature_shape=np.array(self.feature_shape),
-                     stamps=self.stamps, poses=self.poses, covariances=self.covariances,
-                     scan_indices=self.scan_indices, sessions=self.sessions,
+                     feature_storage=self.codec.storage, stamps=self.stamps, poses=self.poses,
+                     covariances=self.covariances, scan_indices=self.scan_indices,
+                     sessions=self.sessions, extra_bytes=self._extra_bytes[self._start:self._end],
                      session=self.session, stats=stats, config=self.config.model_dump_json())
         os.replace(directory / (_FEATURES_FILE + '.tmp'), directory / _FEATURES_FILE)
         os.replace(directory / (_META_FILE + '.tmp'), directory / _META_FILE)
@@ -228,39 +276,45 @@ class FeatureCache:
     @classmethod
     def load(cls, directory, config: FeatureCacheConfig | None = None) -> 'FeatureCache':
         """
-        Read a saved cache; new entries start a new session.
+        Read a saved cache (version 1 or 2); new entries start a new session.
 
-        config: None uses the saved one; a smaller ``max_entries`` trims the oldest entries.
-        Raises FileNotFoundError / ValueError on missing or inconsistent files.
+        config: None uses the saved one; a smaller bound trims the oldest entries; another
+        ``feature_storage`` re-encodes. Raises FileNotFoundError / ValueError on missing or
+        inconsistent files.
         """
         directory = Path(directory)
         for name in (_FEATURES_FILE, _META_FILE):
             if not (directory / name).is_file():
                 raise FileNotFoundError(f'{directory}: no {name} (not a saved feature cache)')
         meta = np.load(directory / _META_FILE, allow_pickle=False)
-        if int(meta['version']) != CACHE_VERSION:
-            raise ValueError(f'{directory}: cache version {int(meta["version"])}, '
-                             f'expected {CACHE_VERSION}')
-        features = torch.load(directory / _FEATURES_FILE, weights_only=True, map_location='cpu')
+        version = int(meta['version'])
+        if version not in (1, CACHE_VERSION):
+            raise ValueError(f'{directory}: cache version {version}, expected {CACHE_VERSION}')
         shape = tuple(int(s) for s in meta['feature_shape'])
         n = len(meta['stamps'])
-        if (not isinstance(features, torch.Tensor) or features.dtype != torch.float16
-                or tuple(features.shape) != (n,) + shape):
+        saved = torch.load(directory / _FEATURES_FILE, weights_only=True, map_location='cpu')
+        storage = str(meta['feature_storage']) if version > 1 else 'float16'
+        if version == 1 and isinstance(saved, torch.Tensor):
+            saved = {'codes': saved}
+        codec = FeatureCodec(storage, shape)
+        if not codec.matches(saved, n):
             raise ValueError(f'{directory}: features do not match meta.npz ({n} x {shape})')
-        if config is None:
+        if config is None:  # a version 1 config gets today's defaults for what it lacks
             config = FeatureCacheConfig.model_validate_json(str(meta['config']))
         cache = cls(shape, config.model_copy(
             update={'initial_capacity': max(config.initial_capacity, n)}))
-        cache._features[:n].copy_(features)
+        for name, tensor in codec.transcode(saved, cache.codec).items():
+            cache._rows[name][:n].copy_(tensor)
         for name, key in (('_stamps', 'stamps'), ('_poses', 'poses'), ('_covs', 'covariances'),
                           ('_scan_indices', 'scan_indices'), ('_sessions', 'sessions')):
             getattr(cache, name)[:n] = meta[key]
+        if version > 1:
+            cache._extra_bytes[:n] = meta['extra_bytes']
         cache._end = n
+        cache._extra_total = int(cache._extra_bytes[:n].sum())
         cache.stats = FeatureCacheStats(**json.loads(str(meta['stats'])))
         cache.session = int(meta['session']) + 1
         # Poses of the old session are in another odometry frame: no keyframe test against them.
         cache._last_kept_pose = None
-        if config.max_entries is not None and n > config.max_entries:
-            cache._start = n - config.max_entries
-            cache.stats.dropped_oldest += cache._start
+        cache._drop_oldest_while(0, 0)  # a smaller bound than the saved one
         return cache

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.detection.loop_record import LoopClosure, record_yaw_deg
 from overlapnet_ros.core.detection.verification import Verification
 
 
@@ -36,8 +36,10 @@ def verify_ranked(ranked, scan_indices, stamps, overlaps, yaws_deg, query_stamp:
     ranked: positions into the (K,) candidate arrays, best first (a selector's ``rank``);
     scan_indices, stamps (s), overlaps, yaws_deg: the gated candidates' (K,) values;
     verify(scan index, seed yaw in degrees) -> Verification of the query against it.
-    The accepted candidate becomes a LoopClosure: its stamp, the heads' overlap and yaw,
-    and ICP's fitness, pose (query in the candidate's frame) and covariance.
+    The accepted candidate becomes a LoopClosure: its stamp, the heads' overlap and yaw
+    (turned into the record's convention, the query in the candidate's frame:
+    ``record_yaw_deg``), and ICP's fitness, pose (query in the candidate's frame) and
+    covariance.
     """
     search = LoopSearch()
     for position in np.asarray(ranked, dtype=np.int64)[:verify_top]:
@@ -47,7 +49,7 @@ def verify_ranked(ranked, scan_indices, stamps, overlaps, yaws_deg, query_stamp:
         if verification.accepted:
             search.loop = LoopClosure(
                 t_query=float(query_stamp), t_match=float(stamps[position]),
-                overlap=float(overlaps[position]), yaw_deg=yaw,
+                overlap=float(overlaps[position]), yaw_deg=record_yaw_deg(yaw),
                 fitness=float(verification.fitness), pose=verification.pose,
                 cov=verification.covariance_ros)
             search.match_index = match

@@ -1,14 +1,20 @@
 """
 Loop-candidate selection: recency window, Mahalanobis gate, ranking of predicted overlaps.
 
-The gate is eq. 16; the ranking 'best_overlap' or the paper's CovNearestOfTop10.
+The gate is eq. 16 with a calibrated radius; the ranking 'best_overlap' or the paper's
+CovNearestOfTop10.
 
 The gate tests the hypothesis "the query is at the candidate's place": with the odometry's
 relative pose ``T_ji = T_j^-1 T_i`` and its chain covariance (covariance.py), the distance
-of ``xi = log(T_ji^-1)`` under that covariance (gate 'se3', 6 dof, as in the paper), or of
-the candidate's position in the query frame under its covariance (gate 'position', 3 dof,
-for revisits in another heading, which a full se(3) gate rejects). Entries without a pose,
-or from another session (another odometry frame), pass ungated with a NaN distance.
+of the candidate's position in the query frame under its covariance (gate 'position', 3 dof,
+the default: a street driven again in the other direction is 180 deg away in yaw, and a
+rotation test would reject it), or of ``xi = log(T_ji^-1)`` (gate 'se3', 6 dof, as in the
+paper). A place has an extent: scans ``place_radius_m`` apart still overlap, so the distance
+is taken to the nearest offset within that radius (``covariance.mahalanobis_to_ball``). The
+radius is the chi-square quantile of ``gate_probability`` for the gate's degrees of freedom,
+so a calibrated covariance keeps that share of the true matches whatever the gate. Entries
+without a pose, or from another session (another odometry frame), pass ungated with a NaN
+distance.
 """
 
 from dataclasses import dataclass
@@ -16,8 +22,12 @@ from typing import Literal, Optional
 
 import numpy as np
 from overlapnet_ros.core.geometry import lie
-from overlapnet_ros.core.geometry.covariance import mahalanobis, relative_covariance
+from overlapnet_ros.core.geometry.covariance import (chi_square_radius, mahalanobis_to_ball,
+                                                     relative_covariance)
 from pydantic import BaseModel, ConfigDict, Field
+
+
+GATE_DOF = {'position': 3, 'se3': 6}
 
 
 class SelectorConfig(BaseModel):
@@ -27,15 +37,29 @@ class SelectorConfig(BaseModel):
 
     exclude_recent: int = Field(
         100, ge=0, description='scans right before the query that are never candidates')
-    gate: Literal['se3', 'position', 'none'] = Field(
-        'se3', description='se3: eq. 16 on log(T); position: 3-dof on the candidate position; '
-        'none: no gate (place recognition)')
-    sigma: float = Field(3.0, gt=0, description='gate radius, Mahalanobis distance')
+    gate: Literal['position', 'se3', 'none'] = Field(
+        'position', description='position: 3 dof on the candidate position in the query '
+        'frame (any heading passes: reverse revisits too); se3: eq. 16 on log(T), 6 dof, '
+        'yaw included; none: no gate (place recognition)')
+    gate_probability: float = Field(
+        0.997, gt=0, lt=1, description='share of true matches the gate keeps under a '
+        'calibrated covariance: the radius is the chi-square quantile for the gate dof '
+        '(0.997: 3.73 position, 4.45 se3)')
+    place_radius_m: float = Field(
+        7.5, ge=0, description='place extent: the gate tests the distance to the nearest '
+        'position within this radius of the candidate (scans metres apart still overlap)')
     max_candidates: Optional[int] = Field(
         None, gt=0, description='keep at most this many gated candidates, nearest first')
     mode: Literal['best_overlap', 'cov_nearest_of_top_k'] = 'cov_nearest_of_top_k'
     top_k: int = Field(10, gt=0)
     min_overlap: float = Field(0.3, ge=0, le=1, description='predicted overlap to accept')
+
+    @property
+    def gate_radius(self) -> float:
+        """Mahalanobis radius of the gate: sqrt of the chi-square quantile (inf: no gate)."""
+        if self.gate == 'none':
+            return float('inf')
+        return chi_square_radius(self.gate_probability, GATE_DOF[self.gate])
 
 
 @dataclass
@@ -58,11 +82,12 @@ def gate_candidates(config: SelectorConfig, query_scan_index: int, scan_indices:
     the query's odometry pose and cumulative world covariance P; poses (N, 4, 4),
     covariances (N, 6, 6): the entries' (NaN rows: no odometry). sessions (N,): rows of
     another session are not gated. Without a query pose, or with gate 'none', every eligible
-    row passes. Returns rows sorted by distance (ungated rows last, newest first).
+    row passes. Returns rows sorted by distance (ties: by odometry distance in metres;
+    ungated rows last, newest first).
     """
     scan_indices = np.asarray(scan_indices)
     rows = np.flatnonzero(query_scan_index - scan_indices > config.exclude_recent)
-    dist = np.full(len(rows), np.nan)
+    dist, metres = np.full(len(rows), np.nan), np.full(len(rows), np.inf)
     if (config.gate != 'none' and query_pose is not None and query_cov is not None
             and poses is not None and len(rows)):
         poses_r, covs_r = np.asarray(poses)[rows], np.asarray(covariances)[rows]
@@ -70,28 +95,37 @@ def gate_candidates(config: SelectorConfig, query_scan_index: int, scan_indices:
         if sessions is not None:
             gated &= np.asarray(sessions)[rows] == query_session
         if gated.any():
-            dist[gated] = _distances(config.gate, query_pose, query_cov, poses_r[gated],
-                                     covs_r[gated])
-        keep = ~gated | (dist <= config.sigma)
-        rows, dist = rows[keep], dist[keep]
-    # Nearest first; ungated rows (NaN) after them, the newest first among those.
-    order = np.lexsort((-scan_indices[rows], np.nan_to_num(dist, nan=np.inf)))
+            dist[gated] = gate_distances(config.gate, query_pose, query_cov, poses_r[gated],
+                                         covs_r[gated], config.place_radius_m)
+            metres[gated] = np.linalg.norm(poses_r[gated][:, :3, 3] - query_pose[:3, 3], axis=1)
+        keep = ~gated | (dist <= config.gate_radius)
+        rows, dist, metres = rows[keep], dist[keep], metres[keep]
+    # Nearest first (ties inside the place radius: by odometry distance in metres); ungated
+    # rows (NaN) after them, the newest first among those.
+    order = np.lexsort((-scan_indices[rows], metres, np.nan_to_num(dist, nan=np.inf)))
     rows, dist = rows[order], dist[order]
     if config.max_candidates is not None:
         rows, dist = rows[:config.max_candidates], dist[:config.max_candidates]
     return Gate(rows.astype(np.int64), dist)
 
 
-def _distances(gate, query_pose, query_cov, poses, covs):
-    """Mahalanobis distances (K,) of the query to K candidates along the odometry chain."""
+def gate_distances(gate: str, query_pose, query_cov, poses, covs,
+                   place_radius_m: float = 0.0) -> np.ndarray:
+    """
+    Mahalanobis distances (K,) of the query to K candidates along the odometry chain.
+
+    gate 'se3' or 'position'; query_pose (4, 4), query_cov (6, 6) P of the query; poses
+    (K, 4, 4), covs (K, 6, 6) of the candidates. The distance is to the nearest pure offset
+    of at most ``place_radius_m`` from the candidate (0: the candidate's pose itself).
+    """
     cov = relative_covariance(query_pose, query_cov, covs)  # of T_ji, body frame of i
     t_ij = lie.inverse(query_pose)[None] @ poses  # candidate j in the query frame
     if gate == 'se3':
-        return mahalanobis(lie.log(t_ij), cov)
+        return mahalanobis_to_ball(lie.log(t_ij), cov, place_radius_m)
     # The position of j in frame i under T_ji exp(eps): dt = -rho + [t_ij]x phi.
     jac = np.concatenate([-np.broadcast_to(np.eye(3), (len(poses), 3, 3)),
                           lie.hat(t_ij[:, :3, 3])], axis=2)
-    return mahalanobis(t_ij[:, :3, 3], lie.transport(cov, jac))
+    return mahalanobis_to_ball(t_ij[:, :3, 3], lie.transport(cov, jac), place_radius_m)
 
 
 def rank_candidates(overlaps, mahalanobis_distances=None,

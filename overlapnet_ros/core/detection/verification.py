@@ -1,18 +1,24 @@
 """
 Geometric verification of a loop candidate: yaw-seeded ICP (kiss-icp) with a fitness test.
 
-The query scan is registered to the candidate scan starting from the predicted yaw. Loop
-pairs can be metres apart along a road, where point-to-point ICP from a zero translation
-slides too slowly (or not at all), so a coarse search of x-y translations at the seeded yaw
-(voxel-occupancy agreement on a grid) comes first; then kiss-icp registrations from coarse
-to fine voxels. The result is accepted when the inlier fraction (fitness) and the inlier
-RMSE pass; its covariance comes from the final correspondences (eq. 13, covariance.py).
+The query and candidate scans are registered starting from the predicted yaw. The candidate
+is a stored cloud (``prepare_scan``: coarse voxels, float16), so it is the side ICP samples
+sparsely: its points move, the live query scan (dense) is the map and the reference of the
+score; a stored cloud as fine as the finest points ICP samples from it (1.5 x the finest
+stage voxel) gives the result the full scan gives. Loop pairs can be metres apart along a
+road, where point-to-point ICP from a zero translation slides too slowly (or not at all), so
+a coarse search of x-y translations at the seeded yaw (voxel-occupancy agreement on a grid)
+comes first; then kiss-icp registrations from coarse to fine voxels. The result is accepted
+when the inlier fraction (fitness) and the inlier RMSE pass; its covariance comes from the
+final correspondences (eq. 13, covariance.py).
 """
 
 from dataclasses import dataclass, field
 import time
+from typing import Literal
 
 import numpy as np
+from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -24,7 +30,14 @@ class VerificationConfig(BaseModel):
 
     max_range_m: float = Field(100.0, gt=0, description='points farther are ignored')
     candidate_voxel_m: float = Field(
-        0.25, gt=0, description='voxel of the stored candidate points (prepare_scan)')
+        0.75, gt=0, description='voxel of the stored candidate points (prepare_scan); up to '
+        '1.5 x the finest stage voxel the result is that of the full scan')
+    candidate_dtype: Literal['float16', 'float32'] = Field(
+        'float16', description='coordinates of the stored candidate points (float16: 8 mm '
+        'steps at 16-32 m, 3 cm at 64-100 m)')
+    query_voxel_m: float = Field(
+        0.25, gt=0, description='voxel of the live query scan, the map ICP aligns to and the '
+        'reference of the fitness')
     translation_search_m: float = Field(
         10.0, ge=0, description='half-width of the x-y translation grid searched at the '
         'seeded yaw before ICP; 0 disables it')
@@ -62,7 +75,8 @@ class Verification:
     Outcome of one verification.
 
     pose: (4, 4) query scan in the candidate's frame (``T_match^-1 T_query``); fitness:
-    inlier fraction of the query's points; rmse: inlier RMSE (m); covariance_ros: (6, 6)
+    inlier fraction of the candidate's points (at 1.5 x the finest stage voxel) within
+    ``inlier_distance_m`` of the query's; rmse: inlier RMSE (m); covariance_ros: (6, 6)
     of ``pose``, x y z roll pitch yaw about the candidate's axes (m^2, rad^2); reason:
     'accepted', 'fitness', 'rmse' or 'too_few_points'; time_s: wall time.
     """
@@ -109,53 +123,62 @@ class Verifier:
 
     def prepare_scan(self, points: np.ndarray) -> np.ndarray:
         """
-        Crop to ``max_range_m`` and voxelise at ``candidate_voxel_m``: (M, 3) float32.
+        Crop to ``max_range_m`` and voxelise at ``candidate_voxel_m``: (M, 3) candidate_dtype.
 
-        What to keep per scan for later verification (~25 k points, 300 KB for a KITTI scan
-        at 0.25 m). Idempotent.
+        What to keep per scan for later verification (~6 k points, 36 kB for a KITTI 00
+        scan at 0.75 m in float16). Rounded to the dtype before the crop and the voxels, so
+        preparing a prepared cloud gives the same points.
         """
+        dtype = np.dtype(self.config.candidate_dtype)
+        return self._crop_voxelise(np.asarray(points)[:, :3].astype(dtype),
+                                   self.config.candidate_voxel_m).astype(dtype)
+
+    def _crop_voxelise(self, xyz: np.ndarray, voxel: float) -> np.ndarray:
+        """(M, 3) float64 points within max_range_m, one per voxel."""
         from kiss_icp.voxelization import voxel_down_sample
-        xyz = np.asarray(points)[:, :3].astype(np.float64)
+        xyz = xyz.astype(np.float64)
         xyz = xyz[np.einsum('ij,ij->i', xyz, xyz) <= self.config.max_range_m ** 2]
-        return voxel_down_sample(xyz, self.config.candidate_voxel_m).astype(np.float32)
+        return voxel_down_sample(xyz, voxel)
 
     def verify(self, query_points: np.ndarray, candidate_points: np.ndarray,
                yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None) -> Verification:
         """
         Register the query scan to the candidate scan and test the result.
 
-        query_points, candidate_points: (N, 3+) in their sensor frames (raw or prepared).
-        yaw_deg: predicted yaw in OverlapNet's convention, the candidate's yaw seen from the
-        query (``geometry.relative_yaw_deg(T_query, T_candidate)``), so ICP starts from a
-        rotation of -yaw_deg. initial_guess: (4, 4) query-in-candidate guess replacing it
-        (the translation search is centred on its translation).
+        query_points: (N, 3+) live scan; candidate_points: (N, 3+) stored (``prepare_scan``)
+        or raw, each in its sensor frame. yaw_deg: predicted yaw in OverlapNet's convention,
+        the candidate's yaw seen from the query (``geometry.relative_yaw_deg(T_query,
+        T_candidate)``), so ICP starts from a rotation of -yaw_deg. initial_guess: (4, 4)
+        query-in-candidate guess replacing it (the translation search is centred on it).
         """
         start = time.perf_counter()
         c = self.config
-        query = self.prepare_scan(query_points).astype(np.float64)
+        query = self._crop_voxelise(np.asarray(query_points)[:, :3], c.query_voxel_m)
         candidate = self.prepare_scan(candidate_points).astype(np.float64)
         guess = yaw_pose(-yaw_deg) if initial_guess is None else np.array(initial_guess, float)
         if min(len(query), len(candidate)) < 10:
             return self._finish(False, guess, 0.0, np.inf, np.full((6, 6), np.nan),
                                 'too_few_points', start)
+        # The stored candidate moves onto the live query: candidate in the query's frame.
+        moving = lie.inverse(guess)
         if c.translation_search_m > 0:
-            guess = self._translation_search(query, candidate, guess)
-        pose = self._icp(query, candidate, guess)
-        return self._score(query, candidate, pose, start)
+            moving = self._translation_search(candidate, query, moving)
+        moving = self._icp(candidate, query, moving)
+        return self._score(candidate, query, moving, start)
 
-    def _translation_search(self, query, candidate, guess):
-        """Best x-y shift on the grid by voxel-occupancy agreement at the guess's rotation."""
+    def _translation_search(self, source, target, guess):
+        """Best x-y shift of source on the grid by occupancy agreement with the target."""
         from kiss_icp.voxelization import voxel_down_sample
         c = self.config
         cell = c.translation_step_m
-        # A dense boolean occupancy grid of the candidate: look-ups are plain indexing.
-        lo = np.floor(candidate.min(0) / cell).astype(np.int64)
-        cand_idx = np.floor(candidate / cell).astype(np.int64) - lo
-        dims = cand_idx.max(0) + 1
+        # A dense boolean occupancy grid of the target: look-ups are plain indexing.
+        lo = np.floor(target.min(0) / cell).astype(np.int64)
+        target_idx = np.floor(target / cell).astype(np.int64) - lo
+        dims = target_idx.max(0) + 1
         occupied = np.zeros(dims, dtype=bool)
-        occupied[tuple(cand_idx.T)] = True
-        # Coarse query points, about one per two cells, keep the look-ups at ~1e5.
-        source = voxel_down_sample(query, 2.0 * cell) @ guess[:3, :3].T + guess[:3, 3]
+        occupied[tuple(target_idx.T)] = True
+        # Coarse source points, about one per two cells, keep the look-ups at ~1e5.
+        source = voxel_down_sample(source, 2.0 * cell) @ guess[:3, :3].T + guess[:3, 3]
         steps = int(np.floor(c.translation_search_m / cell))
         offsets = np.arange(-steps, steps + 1)
         src_idx = np.floor(source / cell).astype(np.int64) - lo  # (n, 3)
@@ -173,7 +196,8 @@ class Verifier:
         best[:2, 3] += cell * np.array([offsets[bx], offsets[by]], dtype=np.float64)
         return best
 
-    def _icp(self, query, candidate, guess):
+    def _icp(self, source, target, guess):
+        """Register ``source`` points to a map of ``target``, coarse to fine: (4, 4)."""
         from kiss_icp.mapping import VoxelHashMap
         from kiss_icp.voxelization import voxel_down_sample
         c = self.config
@@ -181,19 +205,21 @@ class Verifier:
         for voxel, max_corr, kernel in zip(c.stage_voxels_m, c.stage_max_correspondence_m,
                                            c.stage_kernels):
             voxel_map = VoxelHashMap(voxel, c.max_range_m * 2.0, 20)
-            voxel_map.add_points(voxel_down_sample(candidate, 0.5 * voxel))
-            source = voxel_down_sample(query, 1.5 * voxel)
-            pose = self._registration.align_points_to_map(source, voxel_map, pose, max_corr,
+            voxel_map.add_points(voxel_down_sample(target, 0.5 * voxel))
+            moving = voxel_down_sample(source, 1.5 * voxel)
+            pose = self._registration.align_points_to_map(moving, voxel_map, pose, max_corr,
                                                           kernel)
         return pose
 
-    def _score(self, query, candidate, pose, start):
+    def _score(self, source, target, moving, start):
+        """Fitness, RMSE and covariance of ``moving`` (source in the target's frame)."""
         from scipy.spatial import cKDTree
         from kiss_icp.voxelization import voxel_down_sample
         c = self.config
-        source = voxel_down_sample(query, 1.5 * c.stage_voxels_m[-1])
-        moved = source @ pose[:3, :3].T + pose[:3, 3]
-        tree = cKDTree(candidate, leafsize=32, balanced_tree=False, compact_nodes=False)
+        pose = lie.inverse(moving)  # what a loop reports: the query in the candidate's frame
+        source = voxel_down_sample(source, 1.5 * c.stage_voxels_m[-1])
+        moved = source @ moving[:3, :3].T + moving[:3, 3]
+        tree = cKDTree(target, leafsize=32, balanced_tree=False, compact_nodes=False)
         dist, index = tree.query(moved, distance_upper_bound=c.inlier_distance_m)
         inlier = np.isfinite(dist)
         n_in = int(inlier.sum())
@@ -202,8 +228,10 @@ class Verifier:
             return self._finish(False, pose, fitness, np.inf, np.full((6, 6), np.nan),
                                 'too_few_points', start)
         rmse = float(np.sqrt((dist[inlier] ** 2).mean()))
-        cov = covariance_ros(moved[inlier], candidate[index[inlier]], pose,
-                             kernel=c.stage_kernels[-1])
+        cov_moving = covariance_ros(moved[inlier], target[index[inlier]], moving,
+                                    kernel=c.stage_kernels[-1])
+        # moving' = moving exp(xi) (body) is pose' = exp(-xi) pose (world): same covariance.
+        cov = lie.world_to_ros(lie.ros_to_body(cov_moving, moving), pose)
         cov = cov + np.diag(np.asarray(c.min_sigmas) ** 2)
         reason = ('fitness' if fitness < c.min_fitness
                   else 'rmse' if rmse > c.max_rmse_m else 'accepted')

@@ -20,6 +20,8 @@ first-order chain composition ``Sigma <- Ad(U^-1) Sigma Ad(U^-1)^T + C`` from j 
 all j at once. P_i - P_j is a sum of PSD terms, so it stays PSD up to rounding.
 """
 
+from functools import lru_cache
+
 import numpy as np
 from overlapnet_ros.core.geometry import lie
 
@@ -129,3 +131,62 @@ def mahalanobis(xi: np.ndarray, cov: np.ndarray, min_variance: float = 1e-12) ->
     vals = np.maximum(vals, min_variance)
     proj = (np.swapaxes(vecs, -1, -2) @ xi[..., None])[..., 0]
     return np.sqrt((proj ** 2 / vals).sum(-1))
+
+
+@lru_cache(maxsize=64)
+def chi_square_radius(probability: float, dof: int) -> float:
+    """
+    Mahalanobis radius that holds ``probability`` of a ``dof``-dimensional Gaussian.
+
+    sqrt of the chi-square quantile: a calibrated covariance puts a true match within it with
+    that probability (0.997: 3.73 for 3 dof, 4.45 for 6; 3 holds only 0.971 and 0.826).
+    """
+    from scipy.stats import chi2
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f'probability must be in (0, 1), got {probability}')
+    return float(np.sqrt(chi2.ppf(probability, dof)))
+
+
+def mahalanobis_to_ball(xi: np.ndarray, cov: np.ndarray, radius: float,
+                        min_variance: float = 1e-12, iterations: int = 100) -> np.ndarray:
+    """
+    Mahalanobis distances of (K, D) vectors to the ball {(y, 0): |y| <= radius}.
+
+    The first three entries of xi are a position (m), the rest (rotation, D = 6) must be zero
+    in the set: the distance from the estimate to the nearest pure offset of at most
+    ``radius`` metres, min over y of the Mahalanobis norm of ``xi - (y, 0)`` under (K, D, D)
+    ``cov``. It is at most the distance at the true offset, so when the true offset is within
+    the radius the test ``distance <= chi_square_radius(p, D)`` passes with probability >= p.
+    radius 0 is ``mahalanobis``. The rotation part is conditioned out exactly (Schur
+    complement); the ball constraint is a trust-region problem solved by bisection on its
+    multiplier (log scale). Returns (K,).
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    cov = np.broadcast_to(np.asarray(cov, dtype=np.float64), xi.shape + xi.shape[-1:])
+    if radius <= 0 or not len(xi):
+        return mahalanobis(xi, cov, min_variance)
+    vals, vecs = np.linalg.eigh(cov)
+    precision = (vecs / np.maximum(vals, min_variance)[..., None, :]) @ np.swapaxes(vecs, -1, -2)
+    # With P = cov^-1, the quadratic in the offset y has Hessian P_aa and centre
+    # c = x_a + P_aa^-1 P_ab x_b; what y cannot explain is x_b's conditional part.
+    p_aa, p_ab = precision[..., :3, :3], precision[..., :3, 3:]
+    centre = xi[..., :3] + np.linalg.solve(p_aa, (p_ab @ xi[..., 3:, None]))[..., 0]
+    rest = (np.einsum('...i,...ij,...j->...', xi, precision, xi)
+            - np.einsum('...i,...ij,...j->...', centre, p_aa, centre))
+    # min over |y| <= r of (c - y)^T A (c - y), A = P_aa = V diag(1/s) V^T:
+    # y_k = c_k / (1 + mu s_k) in the eigenbasis, mu >= 0 such that |y| = r.
+    inv_s, basis = np.linalg.eigh(p_aa)
+    s = 1.0 / np.maximum(inv_s, 1.0 / np.finfo(np.float64).max)
+    c = (np.swapaxes(basis, -1, -2) @ centre[..., None])[..., 0]
+    norm = np.linalg.norm(c, axis=-1)
+    outside = norm > radius
+    excess = np.where(outside, norm / radius - 1.0, 0.0)
+    lo = np.log(np.maximum(excess / s.max(-1), 1e-300))
+    hi = np.log(np.maximum(excess / s.min(-1), 1e-300))
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        y_sq = ((c / (1.0 + np.exp(mid)[..., None] * s)) ** 2).sum(-1)
+        lo, hi = np.where(y_sq > radius ** 2, mid, lo), np.where(y_sq > radius ** 2, hi, mid)
+    mu = np.exp(0.5 * (lo + hi))[..., None]
+    ball = (c ** 2 * mu ** 2 * s / (1.0 + mu * s) ** 2).sum(-1)
+    return np.sqrt(np.maximum(rest, 0.0) + np.where(outside, ball, 0.0))

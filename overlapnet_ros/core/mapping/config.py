@@ -4,6 +4,7 @@ from typing import Literal
 
 import numpy as np
 from overlapnet_ros.core.geometry.covariance import Sigmas6
+from overlapnet_ros.core.geometry.drift import DriftRates
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
@@ -18,17 +19,21 @@ class PoseGraphConfig(BaseModel):
         1.345, gt=0, description='kernel width k, in standard deviations of the loop noise')
     stamp_tolerance_s: float = Field(
         0.05, gt=0, description='max |loop stamp - node stamp| for a match, seconds')
-    odometry_covariance: Literal['accumulated', 'increment', 'fixed'] = Field(
-        'accumulated', description='accumulated: pose covariance grows along the trajectory '
-        '(the step covariance is the difference); increment: it is the step covariance; '
-        'fixed: use odometry_sigmas')
+    odometry_covariance: Literal['accumulated', 'increment', 'fixed', 'drift'] = Field(
+        'accumulated', description='what the message covariance is: accumulated (the pose '
+        'covariance, growing along the trajectory; a step is the difference of two), '
+        'increment (the covariance of the step since the previous message), fixed (ignored: '
+        'odometry_sigmas per step) or drift (ignored: the drift model); accumulated and '
+        'increment fall back to the drift model on a step whose covariance is unusable')
     odometry_sigmas: Sigmas6 = Field(
-        (0.05, 0.05, 0.05, 0.005, 0.005, 0.005),
-        description='step sigmas for fixed mode and for messages with zero covariance')
+        (0.05, 0.05, 0.05, 0.005, 0.005, 0.005), description='step sigmas for fixed mode')
+    drift: DriftRates = Field(default_factory=DriftRates,
+                              description='drift model of the fallback (core.geometry.drift)')
     prior_sigmas: Sigmas6 = Field(
         (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4), description='prior on the first pose')
     min_sigma: float = Field(
-        1e-4, gt=0, description='floor on covariance eigenvalues (sigma, m or rad)')
+        1e-4, gt=0, description='floor on step and loop covariance eigenvalues and on the '
+        'drift model (sigma, m or rad)')
     outlier_rejection: bool = Field(True, description='chi-square gate and residual test')
     outlier_quantile: float = Field(
         0.999, gt=0, lt=1, description='chi-square (6 dof) quantile for both loop tests')

@@ -21,10 +21,14 @@ DOF = 6
 
 @dataclass
 class Rejection:
-    """A loop found inconsistent: by the gate before entering or by its residual after."""
+    """
+    A loop kept out: by the gate before entering, its residual after, or a failed solve.
+
+    A loop that iSAM2 could not take in ('solver') has chi2 NaN.
+    """
 
     record: LoopClosure
-    reason: Literal['gate', 'residual']
+    reason: Literal['gate', 'residual', 'solver']
     chi2: float  # the test statistic (6 dof) that exceeded the threshold
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.geometry.rigid import quaternion_rotations, rigid_poses
 from scipy.spatial.transform import Rotation
 
 
@@ -77,14 +78,41 @@ def write_kitti(path, poses: np.ndarray) -> None:
     np.savetxt(path, np.asarray(poses)[:, :3, :].reshape(-1, 12), fmt='%.9e')
 
 
+def read_rows(path, n_values: int, kind: str):
+    """
+    Read a text file of ``n_values`` numbers per line; blank and ``#`` lines are skipped.
+
+    Returns ((N, n_values) float64 rows, (N,) their 1-based line numbers). ValueError naming
+    the file and line for a line with another count or a value that is not a number.
+    """
+    rows, lines = [], []
+    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        fields = line.split('#', 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != n_values:
+            raise ValueError(f'{path}, line {number}: a {kind} line has {n_values} values, '
+                             f'got {len(fields)}')
+        try:
+            rows.append([float(v) for v in fields])
+        except ValueError as error:
+            raise ValueError(f'{path}, line {number}: {error}') from None
+        lines.append(number)
+    return np.array(rows, dtype=np.float64).reshape(-1, n_values), np.array(lines, np.int64)
+
+
 def read_kitti(path) -> np.ndarray:
-    """Read a KITTI poses file -> (N, 4, 4) float64."""
-    rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    if rows.size and rows.shape[1] != 12:
-        raise ValueError(f'{path}: a KITTI pose line has 12 values, got {rows.shape[1]}')
+    """
+    Read a KITTI poses file -> (N, 4, 4) float64, each the nearest rigid transform.
+
+    Rotations printed with 6-7 digits are re-orthonormalised (``geometry.rigid``); a line
+    that is no pose (non-finite, a reflection, far from orthonormal) is a ValueError naming
+    the file and its line.
+    """
+    rows, lines = read_rows(path, 12, 'KITTI pose')
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = rows.reshape(-1, 3, 4)
-    return poses
+    return rigid_poses(poses, lambda i: f'{path}, line {lines[i]}')
 
 
 def write_tum(path, stamps: np.ndarray, poses: np.ndarray) -> None:
@@ -96,15 +124,24 @@ def write_tum(path, stamps: np.ndarray, poses: np.ndarray) -> None:
 
 
 def read_tum(path):
-    """Read a TUM trajectory file -> ((N,) stamps in seconds, (N, 4, 4) poses)."""
-    rows = np.loadtxt(path, dtype=np.float64, ndmin=2, comments='#')
-    if rows.size and rows.shape[1] != 8:
-        raise ValueError(f'{path}: a TUM line has 8 values, got {rows.shape[1]}')
+    """
+    Read a TUM trajectory file -> ((N,) stamps in seconds, (N, 4, 4) poses).
+
+    Quaternions are normalised (``geometry.rigid.quaternion_rotations``); a non-finite value
+    or a quaternion far from unit norm is a ValueError naming the file and its line.
+    """
+    rows, lines = read_rows(path, 8, 'TUM')
+
+    def where(i):
+        return f'{path}, line {lines[i]}'
+
+    bad = np.flatnonzero(~np.isfinite(rows).all(axis=1))
+    if len(bad):
+        raise ValueError(f'{where(bad[0])}: non-finite values')
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    if len(rows):
-        poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
-        poses[:, :3, 3] = rows[:, 1:4]
-    return rows[:, 0] if len(rows) else np.zeros(0), poses
+    poses[:, :3, :3] = quaternion_rotations(rows[:, 4:8], where)
+    poses[:, :3, 3] = rows[:, 1:4]
+    return rows[:, 0], poses
 
 
 def write_trajectory(directory, stamps: np.ndarray, poses: np.ndarray):

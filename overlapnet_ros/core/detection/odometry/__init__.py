@@ -3,15 +3,16 @@ Odometry with covariance for the loop-closure gate (paper eq. 13-15).
 
 Sources: KISS-ICP on the scans (``internal``, kiss.py), a SLAM stack's ``nav_msgs/Odometry``
 stream matched to scans by stamp (``topic``, topic.py), or none (place recognition). Every
-source has ``update(points, stamp, point_times) -> OdometryEstimate | None``.
+source has ``update(points, stamp, point_times) -> OdometryEstimate | None``. Every increment
+covariance includes the drift model (drift.py), a random walk per metre and per radian.
 """
 
 from overlapnet_ros.core.detection.odometry.config import (InternalOdometryConfig, OdometryConfig,
                                                            TopicOdometryConfig)
 from overlapnet_ros.core.detection.odometry.estimate import NoOdometry, OdometryEstimate
 
-__all__ = ['get_odometry', 'InternalOdometryConfig', 'NoOdometry', 'OdometryConfig',
-           'OdometryEstimate', 'TopicOdometryConfig']
+__all__ = ['get_odometry', 'InternalOdometryConfig', 'NoOdometry',
+           'OdometryConfig', 'OdometryEstimate', 'TopicOdometryConfig']
 
 
 def get_odometry(config: OdometryConfig | None = None):

@@ -1,12 +1,17 @@
 """
 Settings of the odometry sources: KISS-ICP (internal), a nav_msgs/Odometry topic, or none.
 
-``min_increment_sigmas`` floors every increment covariance, whatever the source.
+Every increment covariance, whatever the source, gets the drift model (``drift``: a random
+walk in distance travelled and angle turned) plus the tiny per-scan ``min_increment_sigmas``:
+eq. 13 covariances of KISS-ICP are far smaller than its real drift, and a topic may publish
+none. Per metre and per radian, the floor neither grows while the robot stands still nor
+shrinks when scans are dropped.
 """
 
 from typing import Literal, Optional
 
 from overlapnet_ros.core.geometry.covariance import Sigmas6
+from overlapnet_ros.core.geometry.drift import DriftRates
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -40,11 +45,9 @@ class TopicOdometryConfig(BaseModel):
     covariance: Literal['accumulated', 'increment', 'drift'] = Field(
         'accumulated', description='accumulated: the message covariance is the pose '
         'covariance (nav_msgs semantics); increment: it is the step since the previous '
-        'message, in the sensor frame; drift: ignore it and use the drift model')
-    drift_translation: float = Field(
-        0.02, ge=0, description='drift model: translation sigma per metre travelled')
-    drift_rotation_rad_per_m: float = Field(
-        2e-4, ge=0, description='drift model: rotation sigma per metre travelled')
+        'message, in the sensor frame; drift: ignore it, the drift model alone. A missing, '
+        'all-zero, non-finite, non-PSD, constant or shrinking covariance falls back to the '
+        'drift model for that step (logged once per kind)')
     max_messages: int = Field(10000, gt=1, description='odometry messages kept for matching')
 
 
@@ -58,9 +61,11 @@ class OdometryConfig(BaseModel):
         'none: no poses, no gate (place recognition)')
     internal: InternalOdometryConfig = InternalOdometryConfig()
     topic: TopicOdometryConfig = TopicOdometryConfig()
+    drift: DriftRates = DriftRates()
     covariance_scale: float = Field(
-        1.0, gt=0, description='multiplies eq. 13 increment covariances (they ignore '
-        'systematic errors, so they are optimistic)')
+        1.0, gt=0, description='multiplies eq. 13 increment covariances and message '
+        'covariances (before the drift model is added)')
     min_increment_sigmas: Sigmas6 = Field(
-        (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4),
-        description='floor added to every increment, body frame, x y z roll pitch yaw (m, rad)')
+        (1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5),
+        description='constant floor added per scan, body frame, x y z roll pitch yaw (m, '
+        'rad): keeps covariances positive definite; the drift model does the rest')

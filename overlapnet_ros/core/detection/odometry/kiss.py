@@ -1,7 +1,14 @@
-"""The ``internal`` odometry source: KISS-ICP on the scans, eq. 13 increment covariances."""
+"""
+The ``internal`` odometry source: KISS-ICP on the scans, eq. 13 increment covariances.
+
+Eq. 13 describes the registration noise only (millimetres per scan on KITTI), not
+KISS-ICP's drift (~0.5 % of the distance), so every increment also gets the drift model
+(drift.py).
+"""
 
 import numpy as np
 from overlapnet_ros.core.detection.odometry.config import OdometryConfig
+from overlapnet_ros.core.detection.odometry.drift import DriftModel
 from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import chain_increment, covariance_ros
@@ -40,7 +47,7 @@ class KissOdometry:
         self._registration = get_registration(kiss)
         self._map = get_voxel_hash_map(kiss)
         self._threshold = get_threshold_estimator(kiss)
-        self._floor = np.diag(np.asarray(self.config.min_increment_sigmas) ** 2)
+        self._drift = DriftModel(self.config)
         self.last_pose = np.eye(4)
         self._last_delta = np.eye(4)
         self._cumulative = np.zeros((6, 6))
@@ -63,8 +70,7 @@ class KissOdometry:
         source = voxel_down_sample(frame_down, voxel * 1.5)
         sigma = self._threshold.get_threshold()
         guess = self.last_pose @ self._last_delta
-        first = self._map.empty()
-        if first:
+        if self._map.empty():  # the first scan is the origin: zero covariance
             pose, increment_cov = guess, np.zeros((6, 6))
         else:
             pose = self._registration.align_points_to_map(
@@ -72,21 +78,23 @@ class KissOdometry:
                 max_correspondance_distance=3.0 * sigma, kernel=sigma)
             map_points = self._map.point_cloud()
             tree = cKDTree(map_points, leafsize=32, balanced_tree=False, compact_nodes=False)
-            increment_cov = self._increment_covariance(source, pose, map_points, tree, sigma)
+            increment_cov = (self._increment_covariance(source, pose, map_points, tree, sigma)
+                             + self._drift.covariance(lie.inverse(self.last_pose) @ pose))
+        increment = lie.inverse(self.last_pose) @ pose
         self._threshold.update_model_deviation(np.linalg.inv(guess) @ pose)
         self._map.update(frame_down, pose)
-        increment = lie.inverse(self.last_pose) @ pose
         self._last_delta, self.last_pose = increment, pose
         self._cumulative = chain_increment(self._cumulative, pose, increment_cov)
         return OdometryEstimate(float(stamp), pose, increment, increment_cov,
                                 self._cumulative.copy())
 
     def _increment_covariance(self, source, pose, map_points, tree, sigma):
+        """Eq. 13 of the final correspondences, scaled, in frame i (zero if too few)."""
         moved = source @ pose[:3, :3].T + pose[:3, 3]
         dist, index = tree.query(moved, distance_upper_bound=3.0 * sigma)
         ok = np.isfinite(dist)
-        if ok.sum() < 10:  # too few matches to estimate anything: the floor alone
-            return self._floor.copy()
+        if ok.sum() < 10:  # too few matches to estimate anything: the drift model alone
+            return np.zeros((6, 6))
         cov = covariance_ros(moved[ok], map_points[index[ok]], pose, kernel=sigma)
         # The map is fixed during ICP, so this is the increment's uncertainty, in frame i.
-        return self.config.covariance_scale * lie.ros_to_body(cov, pose) + self._floor
+        return self.config.covariance_scale * lie.ros_to_body(cov, pose)

@@ -2,30 +2,55 @@
 The ``topic`` odometry source: a SLAM stack's nav_msgs/Odometry stream, matched to scans.
 
 Messages (stamp, pose, 6x6 ROS-order covariance) are buffered with their cumulative world
-covariance P (covariance.py). A scan stamp takes the nearest message within the tolerance,
-or the interpolation between the two messages around it. Message covariances are read as
-configured (``TopicOdometryConfig.covariance``); an all-zero covariance (many SLAM stacks
-publish none) falls back to the drift model for that step.
+covariance P (covariance.py), built as a chain of increments: each step gets the part of
+the message covariance that it explains (``TopicOdometryConfig.covariance``) plus the drift
+model (drift.py), so P stays a sum of positive semi-definite terms whatever the stream says.
+A message covariance that explains nothing (missing, all zero, non-finite, not positive
+semi-definite; in ``accumulated`` mode also constant while moving, or shrinking) is replaced
+by the drift model for that step, and each such kind is logged once at WARN. A scan stamp
+takes the nearest message within the tolerance, or the interpolation between the two
+messages around it.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+import logging
 
 import numpy as np
 from overlapnet_ros.core.detection.odometry.config import OdometryConfig
+from overlapnet_ros.core.detection.odometry.drift import DriftModel
 from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import chain_increment
 
+LOG = logging.getLogger(__name__)
+# Relative tolerance for "equal" and "not positive semi-definite" (float32-rounded messages).
+_TOLERANCE = 1e-6
+_MOVED_M, _MOVED_RAD = 1e-3, 1e-4  # a step shorter than this counts as standing still
+FALLBACKS = {
+    'missing': 'the message has no covariance',
+    'zero': 'the message covariance is all zeros',
+    'non_finite': 'the message covariance has NaN or inf entries',
+    'not_psd': 'the message covariance is not positive semi-definite',
+    'constant': 'the accumulated covariance does not grow while the robot moves',
+    'shrinking': 'the accumulated covariance shrinks between messages (its trace)',
+}
+
 
 @dataclass
 class TopicOdometryStats:
-    """Counters: messages kept / refused (out of order, bad), scans matched / unmatched."""
+    """
+    Counters: messages kept / refused (out of order, bad pose), scans matched / unmatched.
+
+    covariance_fallbacks: steps that used the drift model instead of the message, by kind
+    (``FALLBACKS``).
+    """
 
     messages: int = 0
     messages_refused: int = 0
     scans_matched: int = 0
     scans_interpolated: int = 0
     scans_unmatched: int = 0
+    covariance_fallbacks: dict = field(default_factory=dict)
 
 
 class TopicOdometry:
@@ -34,13 +59,13 @@ class TopicOdometry:
     def __init__(self, config: OdometryConfig | None = None):
         self.config = config or OdometryConfig(source='topic')
         self.topic = self.config.topic
-        self._floor = np.diag(np.asarray(self.config.min_increment_sigmas) ** 2)
+        self._drift = DriftModel(self.config)
         size = self.topic.max_messages
         self._stamps = np.zeros(size)
         self._poses = np.zeros((size, 4, 4))
         self._cums = np.zeros((size, 6, 6))
         self._count = 0
-        self._floor_cum = np.zeros((6, 6))
+        self._last_cov: np.ndarray | None = None  # previous message's usable ROS covariance
         self._previous: OdometryEstimate | None = None
         self.stats = TopicOdometryStats()
 
@@ -54,43 +79,96 @@ class TopicOdometry:
         Buffer one message: stamp (s), (4, 4) pose in the odometry frame, (6, 6) covariance.
 
         Returns False (and counts it) for a stamp not newer than the last or a non-finite
-        pose/covariance. None or all-zero covariance: the drift model.
+        pose. A covariance that is None, zero, non-finite or otherwise unusable is replaced
+        by the drift model for the step (``FALLBACKS``; logged once per kind).
         """
         pose = np.asarray(pose, dtype=np.float64)
-        cov = np.zeros((6, 6)) if cov_ros is None else np.asarray(cov_ros, dtype=np.float64)
-        if (stamp <= self.latest_stamp or not np.isfinite(stamp)
-                or not np.all(np.isfinite(pose)) or not np.all(np.isfinite(cov))):
+        if (not np.isfinite(stamp) or stamp <= self.latest_stamp
+                or pose.shape != (4, 4) or not np.all(np.isfinite(pose))):
             self.stats.messages_refused += 1
             return False
-        self._append(float(stamp), pose, self._cumulative(pose, cov))
+        cov = None if cov_ros is None else np.asarray(cov_ros, dtype=np.float64).reshape(6, 6)
+        if self._count == 0:  # the chain starts from the first message's covariance
+            origin = cov is not None and np.all(cov == 0)  # a chain may start at zero
+            self._last_cov = np.zeros((6, 6)) if origin else self._usable(cov, count=False)
+            cum = (self.config.covariance_scale * lie.ros_to_world(self._last_cov, pose)
+                   if self._last_cov is not None and self.topic.covariance == 'accumulated'
+                   else np.zeros((6, 6)))
+        else:
+            previous_pose = self._poses[self._count - 1]
+            step = lie.inverse(previous_pose) @ pose
+            cum = chain_increment(self._cums[self._count - 1], pose,
+                                  self._step_covariance(cov, previous_pose, pose, step)
+                                  + self._drift.covariance(step))
+        self._append(float(stamp), pose, cum)
         self.stats.messages += 1
         return True
 
-    def _cumulative(self, pose, cov_ros):
-        scale = self.config.covariance_scale
-        first = self._count == 0
-        previous_pose = pose if first else self._poses[self._count - 1]
-        known = self.topic.covariance != 'drift' and np.any(cov_ros)
-        cov_ros = 0.5 * (cov_ros + cov_ros.T)
-        if not first:
-            # The floor accrues per message, so that even a constant published covariance
-            # leaves P_i - P_j positive definite between distinct scans.
-            self._floor_cum = chain_increment(self._floor_cum, pose, self._floor)
-        if self.topic.covariance == 'accumulated' and known:
-            return scale * lie.ros_to_world(cov_ros, pose) + self._floor_cum
-        if first:
-            return np.zeros((6, 6))
-        if known:  # increment mode: the step's covariance, in the sensor frame
-            step_cov = scale * cov_ros + self._floor
-        else:
-            step_cov = self._drift(lie.inverse(previous_pose) @ pose) + self._floor
-        return chain_increment(self._cums[self._count - 1], pose, step_cov)
+    def _step_covariance(self, cov, previous_pose, pose, step):
+        """Body-frame covariance of the step that the message explains (zeros: none)."""
+        mode, scale, none = self.topic.covariance, self.config.covariance_scale, np.zeros((6, 6))
+        if mode == 'drift':
+            return none
+        cov = self._usable(cov, count=True)
+        previous, self._last_cov = self._last_cov, cov
+        if cov is None:
+            return none
+        if mode == 'increment':
+            return scale * cov
+        if previous is None:  # nothing to difference with: this step is the drift's
+            return none
+        moved = (np.linalg.norm(step[:3, 3]) > _MOVED_M
+                 or np.linalg.norm(lie.log(step)[3:]) > _MOVED_RAD)
+        if moved and np.allclose(cov, previous, rtol=_TOLERANCE, atol=0.0):
+            return self._fall_back('constant')
+        # P_i - P_(i-1) in the world frame is the step's contribution when the publisher
+        # propagates along the chain as we do (exact then). Many publish a simpler model
+        # (e.g. variances growing linearly in their own ROS form), whose world difference is
+        # indefinite: then the growth in the ROS form is the step's covariance.
+        world, world_previous = (lie.ros_to_world(cov, pose),
+                                 lie.ros_to_world(previous, previous_pose))
+        tolerance = _TOLERANCE * max(float(np.abs(world).max()),
+                                     float(np.abs(world_previous).max()))
+        vals, vecs = np.linalg.eigh(0.5 * (world - world_previous + (world - world_previous).T))
+        if vals.min() >= -tolerance:
+            return scale * lie.world_to_body((vecs * np.maximum(vals, 0.0)) @ vecs.T, pose)
+        growth = cov - previous
+        for block in (slice(0, 3), slice(3, 6)):  # total variance, metres and radians apart
+            if np.trace(growth[block, block]) < -_TOLERANCE * np.trace(previous[block, block]):
+                return self._fall_back('shrinking')
+        vals, vecs = np.linalg.eigh(growth)
+        return scale * lie.ros_to_body((vecs * np.maximum(vals, 0.0)) @ vecs.T, pose)
 
-    def _drift(self, step):
-        length = float(np.linalg.norm(step[:3, 3]))
-        sig_t = self.topic.drift_translation * length
-        sig_r = self.topic.drift_rotation_rad_per_m * length
-        return np.diag([sig_t ** 2] * 3 + [sig_r ** 2] * 3)
+    def _usable(self, cov, count: bool):
+        """Return the symmetrised message covariance, or None when it is unusable."""
+        kind = None
+        if cov is None:
+            kind = 'missing'
+        elif not np.all(np.isfinite(cov)):
+            kind = 'non_finite'
+        elif not np.any(cov):
+            kind = 'zero'
+        else:
+            cov = 0.5 * (cov + cov.T)
+            if np.linalg.eigvalsh(cov).min() < -_TOLERANCE * float(np.abs(cov).max()):
+                kind = 'not_psd'
+        if kind is None:
+            return cov
+        if count:
+            self._fall_back(kind)
+        return None
+
+    def _fall_back(self, kind: str) -> np.ndarray:
+        """Count a step that the drift model covers; log the first of each kind at WARN."""
+        counts = self.stats.covariance_fallbacks
+        counts[kind] = counts.get(kind, 0) + 1
+        if counts[kind] == 1:
+            LOG.warning('odometry topic: %s; using the drift model for such steps (%.3g m '
+                        'and %.3g rad per sqrt(m), %.3g rad per sqrt(rad))', FALLBACKS[kind],
+                        *(getattr(self.config.drift, k) for k in (
+                            'translation_m_per_sqrt_m', 'rotation_rad_per_sqrt_m',
+                            'rotation_rad_per_sqrt_rad')))
+        return np.zeros((6, 6))
 
     def _append(self, stamp, pose, cum):
         if self._count == len(self._stamps):
