@@ -27,7 +27,9 @@ detector:
     threads: 1                           # torch threads per call; 0: torch's default
     head_batch: 32                       # candidates per head call
     verify_top: 2                        # ranked candidates tried with ICP
-    persistence_dir: ''                  # resume from / save the feature cache here; '': off
+    persistence_dir: ''                  # atomic checkpoints of the cache here; '': off
+    checkpoint_every_scans: 200          # ... after this many searched scans (0: at exit only)
+    checkpoint_every_s: 60.0             # ... or this many seconds with new scans (0: off)
     # Candidate selection (paper Sec. III-D, IV)
     odometry_source: internal            # internal (KISS-ICP) | topic | none
     exclude_recent: 100                  # scans before the query that are never candidates

@@ -18,6 +18,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
+from overlapnet_ros.core.detection.checkpoints import CheckpointStore
 from overlapnet_ros.core.detection.feature_cache import FeatureCache
 from overlapnet_ros.core.detection.loop_record import LABEL, LoopClosure
 from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
@@ -372,10 +373,11 @@ def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, kitti_sc
         if process.poll() is None:
             process.kill()
     assert code == 0, log
-    assert f'saved 3 cached scans to {cache_dir}' in log
-    cache = FeatureCache.load(cache_dir)
+    folder = CheckpointStore(cache_dir).latest()
+    assert f'checkpointed 3 cached scans to {folder}' in log
+    cache = FeatureCache.load(folder)
     np.testing.assert_allclose(cache.stamps, first_stamps)
-    used = yaml.safe_load((cache_dir / 'detector_config.yaml').read_text())
+    used = yaml.safe_load((folder / 'detector_config.yaml').read_text())
     assert used['detector']['persistence_dir'] == str(cache_dir)
 
     log_path = tmp_path / 'node2.log'
@@ -402,7 +404,8 @@ def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, kitti_sc
         if process.poll() is None:
             process.kill()
     assert code == 0, log
-    assert len(FeatureCache.load(cache_dir)) == 4
+    assert f'restored 3 cached scans from {folder}' in log
+    assert len(FeatureCache.load(CheckpointStore(cache_dir).latest())) == 4
 
 
 def sim_odometry(seq, index, step_sigmas):

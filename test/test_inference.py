@@ -170,19 +170,38 @@ def test_cli_infer_errors_name_the_problem(tmp_path, kitti_dir, checkpoint, caps
     assert 'no.bin' in capsys.readouterr().err
 
 
-def test_shipped_model_matches_a_real_scan_with_itself(kitti_dir):
-    """
-    The trained default model on real KITTI scans (it was trained on the simulator only).
+def _turned(points, angle_deg):
+    """Return the cloud of a sensor turned by -angle_deg about z in place, and its pose."""
+    pose = np.eye(4)
+    c, s = np.cos(np.radians(-angle_deg)), np.sin(np.radians(-angle_deg))
+    pose[:2, :2] = [[c, -s], [s, c]]
+    turned = points.copy()
+    turned[:, :3] = points[:, :3] @ pose[:3, :3]  # p_sensor = R^T p_world
+    return turned, pose
 
-    A scan against itself overlaps highly at yaw 0; turned by 10 degrees (25 columns, within
-    the training augmentation) it still overlaps highly and the yaw follows within 4 deg
-    (the legs shift features by one bin per 2 columns, not 2.5: see MODEL_CARD.md).
+
+@pytest.mark.parametrize('frame', [0, 9])
+def test_shipped_model_matches_a_real_scan_turned_all_round(kitti_dir, frame):
     """
+    The default model (simulator-trained) on a real KITTI scan turned to 24 headings.
+
+    Each turned copy is projected again (15 deg is 37.5 columns: no exact roll) and matched
+    against the scan as it was: the predicted yaw is the true relative yaw within 1 deg
+    (a bin is 0.8 deg) at every heading, reverse (180 deg) included, and the overlap stays
+    within 0.05 of the scan's overlap with itself.
+    """
+    from overlapnet_ros.core.geometry.poses import relative_yaw_deg
     from overlapnet_ros.core.network.checkpoint import load_checkpoint
-    fast = FastOverlapNet(load_checkpoint(default_weights_path()))
-    for i in (0, 5, 9):
-        image = scan_input(read_scan(kitti_dir / 'velodyne' / f'{i:06d}.bin'), ModelConfig())
-        features = fast.embed(np.stack([image, np.roll(image, 25, axis=-1)]))
-        overlap, yaw = fast.overlap_and_yaw(features[0], features)
-        assert overlap.min() > 0.7, (i, overlap)
-        assert yaw[0] == 0.0 and abs(yaw[1] - 10.0) <= 4.0, (i, yaw)
+    model = load_checkpoint(default_weights_path())
+    fast = FastOverlapNet(model)
+    points = read_scan(kitti_dir / 'velodyne' / f'{frame:06d}.bin')
+    angles = np.arange(24) * 15.0
+    turned = [_turned(points, a) for a in angles]
+    features = fast.embed(np.stack([scan_input(cloud, model.config) for cloud, _ in turned]))
+    overlap, yaw = fast.overlap_and_yaw(features[0], features)
+    expected = np.array([relative_yaw_deg(np.eye(4), pose) for _, pose in turned])
+    error = np.abs(wrap_deg(yaw - expected))
+    print(f'\nframe {frame}: yaw error max {error.max():.2f} deg, overlap '
+          f'{overlap.min():.3f}-{overlap.max():.3f}')
+    assert error.max() <= 1.0, dict(zip(angles, np.round(error, 2)))
+    assert overlap[0] - overlap.min() <= 0.05, dict(zip(angles, np.round(overlap, 3)))

@@ -85,6 +85,10 @@ class DetectorNode(Node):
                 f"weights '' means the shipped default model {default_weights_path()}, which "
                 'does not exist yet: train it, or set the weights parameter to a checkpoint')
         self.detector = LoopDetector(config)
+        if self.detector.persistence_message:  # restored n scans, or refused a checkpoint
+            log = self.get_logger()
+            (log.info if self.detector.restored else log.warning)(
+                self.detector.persistence_message)
         self.counts = dict.fromkeys(('received', 'malformed', 'too_few_points', 'intake_errors',
                                      'loops_published', 'markers'), 0)
         self.gaps = StampGaps()
@@ -272,7 +276,7 @@ class DetectorNode(Node):
             config = self.detector.config.model_dump(mode='json')
             (folder / 'detector_config.yaml').write_text(yaml.safe_dump(
                 {'detector': config, 'node': self.settings.model_dump()}, sort_keys=False))
-            summary += f'; saved {len(self.detector.cache)} cached scans to {folder}'
+            summary += f'; checkpointed {len(self.detector.cache)} cached scans to {folder}'
         return summary
 
 

@@ -29,8 +29,12 @@ DESCRIPTIONS = {
     'device': 'cpu | cuda: where the leg and the heads run',
     'threads': 'torch threads per call; 1: intake and search run side by side on their own '
                "threads; 0: torch's default (all cores)",
-    'persistence_dir': 'folder the feature cache is resumed from and saved to at shutdown; '
-                       "'': no persistence",
+    'persistence_dir': 'folder of atomic checkpoints (cache + stored scans): resumed from at '
+                       "start, written periodically and at shutdown; '': no persistence",
+    'checkpoint_every_scans': 'with persistence_dir: checkpoint after this many searched '
+                              'scans; 0: only at shutdown',
+    'checkpoint_every_s': 'with persistence_dir: checkpoint after this many seconds with new '
+                          'scans; 0: never by time',
     'selector.mode': "best_overlap | cov_nearest_of_top_k (the paper's CovNearestOfTop10)",
     'selector.top_k': 'predicted overlaps kept before the ranking',
     'selector.max_candidates': 'at most this many gated candidates per query, nearest first; '

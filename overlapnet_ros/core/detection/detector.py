@@ -14,11 +14,15 @@ Two stages, so a node can keep scan intake off the loop search:
 """
 
 from dataclasses import dataclass, field
+from datetime import datetime
+import logging
 from pathlib import Path
 import time
 from typing import Literal
 
 import numpy as np
+from overlapnet_ros.core.detection.checkpoints import (CheckpointError, CheckpointStore,
+                                                       model_fingerprint)
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
 from overlapnet_ros.core.detection.loop_record import LoopClosure
 from overlapnet_ros.core.detection.loops import verify_ranked
@@ -29,6 +33,8 @@ from overlapnet_ros.core.detection.verification import VerificationConfig, Verif
 from overlapnet_ros.core.images.projection import ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
 import torch
+
+LOG = logging.getLogger(__name__)
 
 
 class DetectorConfig(BaseModel):
@@ -42,7 +48,13 @@ class DetectorConfig(BaseModel):
     head_batch: int = Field(32, gt=0, description='candidates per head call')
     verify_top: int = Field(2, ge=1, description='ranked candidates tried with ICP')
     keep_scores: bool = Field(False, description='return every candidate score (evaluation)')
-    persistence_dir: str | None = Field(None, description='cache folder to resume from/save')
+    persistence_dir: str | None = Field(
+        None, description='folder of the checkpoints (cache + stored scans) to resume from')
+    checkpoint_every_scans: int = Field(
+        200, ge=0, description='with persistence_dir: checkpoint after this many new scans '
+        '(0: only at shutdown)')
+    checkpoint_every_s: float = Field(
+        60.0, ge=0, description='... or after this many seconds with new scans (0: never)')
     projection: ProjectionConfig = ProjectionConfig()
     odometry: OdometryConfig = OdometryConfig()
     cache: FeatureCacheConfig = FeatureCacheConfig()
@@ -143,13 +155,8 @@ class LoopDetector:
         self.selector = CandidateSelector(c.selector)
         self.verifier = Verifier(c.verification)
         shape = (128, model.config.feature_width)
-        directory = Path(c.persistence_dir) if c.persistence_dir else None
-        if directory is not None and (directory / 'meta.npz').is_file():
-            self.cache = FeatureCache.load(directory, c.cache)
-            self.scans = ScanStore.load(directory, self.verifier.prepare_scan)
-        else:
-            self.cache = FeatureCache(shape, c.cache)
-            self.scans = ScanStore()
+        self.cache, self.scans = FeatureCache(shape, c.cache), ScanStore()
+        self._restore(shape, model_fingerprint(model))
         self.n_offered = int(self.cache.scan_indices.max()) + 1 if len(self.cache) else 0
         self.counters = {'scans': 0, 'no_odometry': 0, 'gated': 0, 'evaluated': 0,
                          'loops': 0, 'rejected': 0}
@@ -212,6 +219,7 @@ class LoopDetector:
         result.timings_ms['verify'] = 1e3 * (time.perf_counter() - tick)
         self._remember(scan, pose, cov)
         self._count(result)
+        self._maybe_checkpoint()
         return result
 
     def process(self, points: np.ndarray, stamp: float,
@@ -236,12 +244,46 @@ class LoopDetector:
         self.counters['loops'] += result.loop is not None
         self.counters['rejected'] += sum(not v.accepted for _, v in result.verifications)
 
+    def _restore(self, shape, fingerprint: str):
+        """Resume from persistence_dir's last checkpoint, or refuse it and start beside it."""
+        self.fingerprint, self.store, self.restored = fingerprint, None, None
+        self._checkpointed = (0, time.monotonic())  # scans searched, when
+        self.persistence_message = None
+        if not self.config.persistence_dir:
+            return
+        self.store = CheckpointStore(self.config.persistence_dir)
+        try:
+            self.restored = self.store.read(self.config.cache, fingerprint, shape,
+                                            self.verifier.prepare_scan)
+        except CheckpointError as error:
+            # never overwrite what could not be read: a fresh root beside it
+            fresh = f'{self.store.root}-fresh-{datetime.now():%Y%m%dT%H%M%S}'
+            self.store = CheckpointStore(fresh)
+            self.persistence_message = f'refused {error}; starting a fresh cache in {fresh}'
+            LOG.warning(self.persistence_message)
+        if self.restored is not None:
+            self.cache, self.scans = self.restored.cache, self.restored.scans
+            self.persistence_message = (f'restored {len(self.cache)} cached scans from '
+                                        f'{self.restored.folder}')
+            LOG.info(self.persistence_message)
+
+    def _maybe_checkpoint(self):
+        c = self.config
+        if self.store is None:
+            return
+        done, when = self._checkpointed
+        new = self.counters['scans'] - done
+        due = ((c.checkpoint_every_scans and new >= c.checkpoint_every_scans)
+               or (c.checkpoint_every_s and new and
+                   time.monotonic() - when >= c.checkpoint_every_s))
+        if due:
+            self.save()
+
     def save(self, directory=None) -> Path | None:
-        """Write the cache and the stored scans to ``directory`` (or persistence_dir)."""
-        directory = directory or self.config.persistence_dir
-        if directory is None:
+        """Checkpoint the cache and stored scans atomically (into directory or the store)."""
+        store = CheckpointStore(directory) if directory is not None else self.store
+        if store is None:
             return None
-        directory = Path(directory)
-        self.cache.save(directory)
-        self.scans.save(directory)
-        return directory
+        folder = store.write(self.cache, self.scans, self.fingerprint)
+        self._checkpointed = (self.counters['scans'], time.monotonic())
+        return folder
