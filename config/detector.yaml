@@ -9,14 +9,17 @@ detector:
     # Topics, frames, QoS
     cloud_topic: /points                 # sensor_msgs/PointCloud2 in
     cloud_reliability: best_effort       # best_effort (sensor-data QoS) | reliable
+    cloud_depth: 20                      # clouds DDS holds while the intake is busy
     odometry_topic: /odometry            # nav_msgs/Odometry in, when odometry_source: topic
     odometry_out_topic: /overlapnet/odometry   # nav_msgs/Odometry out, when internal
     loop_topic: /loop_closures           # std_msgs/Float64MultiArray, 48-value records
     markers_topic: /loop_closures/markers  # visualization_msgs/MarkerArray for RViz
     lio_sam_topic: ''                    # e.g. lio_loop/loop_closure_detection; '': off
     frame_id: odom                       # frame of markers and odometry out
-    # Intake: the search runs on a worker thread fed by a bounded queue
-    queue_size: 5
+    # Intake embeds; the odometry thread tracks every scan in order (and caches it); the
+    # search thread takes tracked scans from a bounded queue and may shed load
+    odometry_queue_size: 100             # embedded scans waiting for the odometry
+    queue_size: 5                        # tracked scans waiting for the search
     drop_policy: drop_oldest             # drop_oldest | drop_newest (counted on /diagnostics)
     odometry_wait_s: 0.5                 # topic source: wait this long for odometry at a scan
     min_points: 100                      # clouds with fewer valid points are skipped

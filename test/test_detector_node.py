@@ -354,6 +354,55 @@ def test_revisits_close_true_loops_and_scans_of_elsewhere_close_none(
     assert len(set(found) & {9, 7, 5, 3, 1}) >= 4, log  # the revisits, bar one at most
 
 
+def test_a_burst_sheds_searches_but_the_odometry_and_cache_get_every_scan(
+        ros, tmp_path, kitti_scans, kitti):
+    """
+    Ten KITTI 00 clouds published at once into a search queue of one (issue 11).
+
+    The search (no gate, three ICP tries a scan) cannot keep up and drops scans, counted;
+    the odometry takes every scan in order: ten /overlapnet/odometry messages whose poses
+    follow KITTI's ground truth within 0.3 m (no gap in the chain), and ten cache entries.
+    """
+    node, executor = ros
+    log_path = tmp_path / 'node.log'
+    process = start_node(log_path, f'weights:={shipped_model()}', 'diagnostics_period_s:=0.1',
+                         'cloud_reliability:=reliable', 'queue_size:=1', 'gate:=none',
+                         'exclude_recent:=0', 'verify_top:=3', 'min_overlap:=0.0',
+                         'cache.keyframe_distance_m:=0.0', 'cache.keyframe_angle_deg:=0.0')
+    try:
+        io = Listener(node)
+        io.wait_ready(executor, process)
+        stamps = T0 + 0.1 * np.arange(len(kitti_scans))
+        for scan, stamp in zip(kitti_scans, stamps):
+            io.cloud_pub.publish(cloud_message(scan, stamp))
+        try:
+            spin_until(executor, lambda: len(io.odometry) == len(stamps)
+                       and io.count('scans_searched') + io.count('scans_dropped_load')
+                       == len(stamps) and io.count('queue_length') == 0, 120, 'every scan',
+                       process)
+        except BaseException:
+            print(len(io.odometry), io.values())
+            raise
+        values = io.values()
+        code, log = stop(process, log_path)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert code == 0, log
+    print(f"\nsearched {values['scans_searched']}, dropped {values['scans_dropped_load']}")
+    assert values['scans_tracked'] == values['cache_entries'] == str(len(stamps))
+    assert values['scans_dropped_odometry'] == '0' and values['scans_missed_upstream'] == '0'
+    assert int(values['scans_dropped_load']) >= 1
+    assert [stamp_to_seconds(m.header.stamp) for m in io.odometry] == pytest.approx(
+        stamps.tolist(), abs=1e-6)
+    poses = np.array([pose_to_matrix(m.pose.pose) for m in io.odometry])
+    for k in range(len(stamps)):
+        shift, _ = pose_error(relative_pose(poses[0], poses[k]),
+                              relative_pose(kitti.poses[0], kitti.poses[k]))
+        assert shift < 0.3, (k, shift)
+    assert f'{len(stamps)} scans tracked' in log
+
+
 def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, kitti_scans, kitti):
     node, executor = ros
     cache_dir, log_path = tmp_path / 'cache', tmp_path / 'node.log'
@@ -558,7 +607,7 @@ def test_default_qos_and_sigterm(ros, tmp_path, random_weights):
         if process.poll() is None:
             process.kill()
     assert code == 0, log
-    assert '0 scans searched' in log
+    assert '0 scans tracked, 0 searched' in log
 
 
 def flatten(tree, prefix=''):

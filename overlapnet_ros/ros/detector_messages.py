@@ -22,17 +22,20 @@ from visualization_msgs.msg import Marker, MarkerArray
 LOOP_MARKER_NAMESPACE = 'loop_closures'
 
 
-def cloud_qos(reliability: str) -> QoSProfile:
+def cloud_qos(reliability: str, depth: int = 20) -> QoSProfile:
     """
-    Return the PointCloud2 input's QoS: 'best_effort' is the sensor-data profile (depth 5).
+    Return the PointCloud2 input's QoS: 'best_effort' is the sensor-data profile.
 
-    'reliable' keeps its depth but asks for RELIABLE delivery, which a RELIABLE publisher (a
-    bag replay) then honours for the large clouds that best effort loses on a busy link.
+    'reliable' asks for RELIABLE delivery, which a RELIABLE publisher (a bag replay) then
+    honours for the large clouds that best effort loses on a busy link. depth: the clouds
+    the DDS reader holds while the intake is busy (the sensor-data profile's 5 lost half of
+    a 10-cloud burst, silently: the newest clouds leave no stamp gap).
     """
-    if reliability == 'best_effort':
-        return qos_profile_sensor_data
-    return QoSProfile(depth=qos_profile_sensor_data.depth,
-                      reliability=ReliabilityPolicy.RELIABLE)
+    profile = QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
+                         durability=qos_profile_sensor_data.durability)
+    if reliability == 'reliable':
+        profile.reliability = ReliabilityPolicy.RELIABLE
+    return profile
 
 
 def odometry_message(stamp: float, frame_id: str, child_frame_id: str, pose: np.ndarray,

@@ -16,13 +16,13 @@ Run: ``ros2 run overlapnet_ros detector --ros-args --params-file config/detector
 
 from dataclasses import dataclass
 import sys
-import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.detection.detector import EmbeddedScan, LoopDetector
+from overlapnet_ros.core.detection.detector import LoopDetector
+from overlapnet_ros.core.detection.scans import EmbeddedScan, TrackedScan
 # The node's search thread; test_benchmark_detector imports it from here by this name.
 from overlapnet_ros.core.detection.worker import QueueWorker
 from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
@@ -44,33 +44,12 @@ import yaml
 
 @dataclass
 class Intake:
-    """An embedded scan on its way to the search: its frame and intake timing."""
+    """A scan on its way to the odometry (embedded) and the search (tracked)."""
 
-    scan: EmbeddedScan
+    scan: EmbeddedScan | TrackedScan
     frame_id: str
     received: float
     intake_ms: float
-
-
-class _LockedOdometry:
-    """The topic odometry shared by the subscription and the search thread, behind a lock."""
-
-    def __init__(self, odometry):
-        self._odometry, self._lock = odometry, threading.Lock()
-        self.stats = odometry.stats
-
-    def add_message(self, stamp, pose, cov_ros) -> bool:
-        with self._lock:
-            return self._odometry.add_message(stamp, pose, cov_ros)
-
-    def update(self, points_xyz=None, stamp: float = 0.0, point_times=None):
-        with self._lock:
-            return self._odometry.update(points_xyz, stamp, point_times)
-
-    @property
-    def latest_stamp(self) -> float:
-        with self._lock:
-            return self._odometry.latest_stamp
 
 
 class DetectorNode(Node):
@@ -106,14 +85,17 @@ class DetectorNode(Node):
         if source == 'internal':
             self.odom_pub = self.create_publisher(Odometry, s.odometry_out_topic, 10)
         elif source == 'topic':
-            self.detector.odometry = _LockedOdometry(self.detector.odometry)
             self.create_subscription(Odometry, s.odometry_topic, self._on_odometry, reliable)
             # Wait for odometry at the scan's stamp, once the stream has started at all.
             ready = self._odometry_covers
-        self.worker = QueueWorker(self._search, s.queue_size, s.drop_policy, ready,
-                                  s.odometry_wait_s, self._on_search_error, 'loop_search')
+        # Two threads: the odometry takes every scan in order (and caches it); the search
+        # may shed load. Intake (this node's callback) only embeds.
+        self.worker = QueueWorker(self._search, s.queue_size, s.drop_policy,
+                                  on_error=self._on_search_error, name='loop_search')
+        self.tracker = QueueWorker(self._track, s.odometry_queue_size, 'drop_newest', ready,
+                                   s.odometry_wait_s, self._on_track_error, 'odometry')
         self.create_subscription(PointCloud2, s.cloud_topic, self._on_cloud,
-                                 cloud_qos(s.cloud_reliability))
+                                 cloud_qos(s.cloud_reliability, s.cloud_depth))
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics)
         c = config.selector
         self.get_logger().info(
@@ -143,12 +125,34 @@ class DetectorNode(Node):
             return
         intake_ms = 1e3 * (time.perf_counter() - start)
         self.latency['intake'].add(intake_ms)
-        no_drop = self.worker.submit(Intake(scan, msg.header.frame_id, start, intake_ms))
-        dropped = self.worker.dropped
-        if not no_drop and (dropped <= 10 or dropped % 100 == 0):
-            self.get_logger().warning(
-                f'search queue full ({self.settings.queue_size}): {self.worker.dropped} scans '
-                f'dropped so far ({self.settings.drop_policy})')
+        if not self.tracker.submit(Intake(scan, msg.header.frame_id, start, intake_ms)):
+            dropped = self.tracker.dropped
+            if dropped <= 10 or dropped % 100 == 0:
+                self.get_logger().error(
+                    f'odometry queue full ({self.settings.odometry_queue_size}): {dropped} '
+                    'scans not tracked so far: the odometry has a gap')
+
+    def _track(self, item: Intake):
+        """Odometry thread: every scan, in order; then it is offered to the search."""
+        tracked = self.detector.track(item.scan)
+        self.latency['odometry'].add(tracked.odometry_ms)
+        estimate = tracked.odometry
+        if self.odom_pub is not None and estimate is not None:
+            self.odom_pub.publish(odometry_message(
+                item.scan.stamp, self.frame_id, item.frame_id, estimate.pose,
+                estimate.pose_covariance_ros()))
+        if not self.worker.submit(Intake(tracked, item.frame_id, item.received,
+                                         item.intake_ms)):
+            dropped = self.worker.dropped
+            if dropped <= 10 or dropped % 100 == 0:
+                self.get_logger().warning(
+                    f'search queue full ({self.settings.queue_size}): {dropped} scans not '
+                    f'searched so far ({self.settings.drop_policy}; odometry and cache have '
+                    'them all)')
+
+    def _on_track_error(self, error: Exception):
+        self.get_logger().error(f'odometry failed ({self.tracker.errors} so far): '
+                                f'{type(error).__name__}: {error}')
 
     def _point_times(self, times):
         """Per-point times scaled to [0, 1] when the odometry deskews, else None."""
@@ -185,13 +189,9 @@ class DetectorNode(Node):
         self.latency['queue_wait'].add(1e3 * (start - item.received) - item.intake_ms)
         result = self.detector.search(item.scan)
         self.latency['search'].add(1e3 * (time.perf_counter() - start))
-        for stage in ('odometry', 'heads', 'verify'):
+        for stage in ('heads', 'verify'):
             self.latency[stage].add(result.timings_ms.get(stage, 0.0))
         estimate = result.odometry
-        if self.odom_pub is not None and estimate is not None:
-            self.odom_pub.publish(odometry_message(
-                item.scan.stamp, self.frame_id, item.frame_id, estimate.pose,
-                estimate.pose_covariance_ros()))
         loop = result.loop
         if loop is None:
             return
@@ -203,21 +203,12 @@ class DetectorNode(Node):
             f'loop {loop.t_query:.3f} s -> {loop.t_match:.3f} s: overlap {loop.overlap:.2f}, '
             f'yaw {loop.yaw_deg:.1f} deg, fitness {loop.fitness:.2f}, '
             f'|t| {np.linalg.norm(loop.pose[:3, 3]):.2f} m')
-        match_pose = self._match_pose(result.match_index)
+        match_pose = self.detector.session_pose(result.match_index)
         if estimate is not None and match_pose is not None:
             self.marker_pub.publish(loop_marker(self.counts['markers'], loop.t_query,
                                                 self.frame_id, estimate.pose[:3, 3],
                                                 match_pose[:3, 3]))
             self.counts['markers'] += 1
-
-    def _match_pose(self, scan_index: int):
-        """Odometry pose (4, 4) of a cached scan of this session, or None."""
-        cache = self.detector.cache
-        rows = np.flatnonzero(cache.scan_indices == scan_index)
-        if not len(rows) or cache.sessions[rows[0]] != cache.session:
-            return None  # another session's odometry frame: no line to draw
-        pose = cache.poses[rows[0]]
-        return pose if np.all(np.isfinite(pose)) else None
 
     def _on_search_error(self, error: Exception):
         self.get_logger().error(f'loop search failed ({self.worker.errors} so far): '
@@ -231,6 +222,10 @@ class DetectorNode(Node):
                   'scans_malformed': self.counts['malformed'],
                   'scans_too_few_points': self.counts['too_few_points'],
                   'scans_intake_errors': self.counts['intake_errors'],
+                  'scans_tracked': self.tracker.processed,
+                  'scans_dropped_odometry': self.tracker.dropped,
+                  'odometry_errors': self.tracker.errors,
+                  'odometry_queue_length': len(self.tracker),
                   'scans_dropped_load': w.dropped, 'scans_searched': w.processed,
                   'scans_missed_upstream': self.gaps.missed,
                   'search_errors': w.errors, 'queue_length': len(w),
@@ -256,6 +251,8 @@ class DetectorNode(Node):
                    + values['scans_intake_errors'])
         problems = [f'{n} {what}' for n, what in (
             (skipped, 'clouds skipped'), (values['scans_dropped_load'], 'scans dropped for load'),
+            (values['scans_dropped_odometry'], 'scans dropped before the odometry'),
+            (values['odometry_errors'], 'odometry errors'),
             (values['scans_missed_upstream'], 'clouds missed upstream (stamp gaps)'),
             (values['search_errors'], 'search errors')) if n]
         msg = DiagnosticArray()
@@ -267,10 +264,16 @@ class DetectorNode(Node):
         self.diag_pub.publish(msg)
 
     def close(self) -> str:
-        """Stop the search thread and, with persistence_dir, save the cache; returns a summary."""
+        """Track what is waiting, stop both threads, checkpoint (persistence_dir); summary."""
+        deadline = time.monotonic() + 10.0  # the embedded scans still waiting get tracked
+        while not self.tracker.idle() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        untracked = self.tracker.stop()
         discarded = self.worker.stop()
-        summary = (f'{self.worker.processed} scans searched, {discarded} waiting scans '
-                   'discarded at shutdown')
+        summary = (f'{self.tracker.processed} scans tracked, {self.worker.processed} '
+                   f'searched, {discarded} waiting searches discarded at shutdown')
+        if untracked:
+            summary += f', {untracked} scans not tracked'
         folder = self.detector.save()
         if folder is not None:
             config = self.detector.config.model_dump(mode='json')

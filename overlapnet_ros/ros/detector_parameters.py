@@ -77,11 +77,17 @@ class NodeConfig(BaseModel):
                                "LIO-SAM, e.g. lio_loop/loop_closure_detection; '': off")
     frame_id: str = Field('odom', min_length=1, description='odometry frame of the markers '
                           "and of the odometry out (topic source: the input's frame)")
-    queue_size: int = Field(5, ge=1, description='embedded scans waiting for the search')
+    cloud_depth: int = Field(20, ge=1, description='history of the cloud subscription: '
+                             'clouds DDS holds while the intake is busy (2 s at 10 Hz)')
+    queue_size: int = Field(5, ge=1, description='tracked scans waiting for the search (a '
+                            'full queue drops one, counted: the search sheds load)')
+    odometry_queue_size: int = Field(
+        100, ge=1, description='embedded scans waiting for the odometry, which takes every '
+        'scan in order (10 s at 10 Hz; past it a scan is dropped and counted)')
     drop_policy: Literal['drop_oldest', 'drop_newest'] = Field(
         'drop_oldest', description='which scan a full queue drops (counted)')
     odometry_wait_s: float = Field(0.5, ge=0, description='topic source: how long a scan '
-                                   'waits for odometry at its stamp before it is searched')
+                                   'waits for odometry at its stamp before it is tracked')
     min_points: int = Field(100, ge=1, description='clouds with fewer points are skipped')
     diagnostics_period_s: float = Field(1.0, gt=0, description='seconds between diagnostics')
 

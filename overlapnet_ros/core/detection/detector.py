@@ -1,22 +1,25 @@
 """
 The online loop-closure pipeline, ROS-free: what the ``detector`` node runs on every scan.
 
-Two stages, so a node can keep scan intake off the loop search:
+Three stages, so a node can keep scan intake and odometry off the loop search:
 
 - ``embed(points, stamp)``: range/normal(/intensity) images and the leg embedding (fast,
   every scan);
-- ``search(embedded)``: odometry (and its covariance), the Mahalanobis gate over the feature
-  cache, the delta and correlation heads on the gated candidates in batches, the ranking
-  (best overlap or CovNearestOfTopK), yaw-seeded ICP on the best candidates, and finally
-  the scan's own entry in the cache. Returns a ``SearchResult`` with the loop, if any.
+- ``track(embedded)``: odometry (and its covariance), then the scan's entry in the feature
+  cache; every scan, in order;
+- ``search(tracked)``: the Mahalanobis gate over the feature cache, the delta and
+  correlation heads on the gated candidates in batches, the ranking (best overlap or
+  CovNearestOfTopK), yaw-seeded ICP on the best candidates. Returns a ``SearchResult``
+  with the loop, if any. A node may skip it under load; ``track`` and ``search`` may run
+  on two threads (a lock guards the cache).
 
-``process(points, stamp)`` runs both. Offline evaluation uses the same object.
+``process(points, stamp)`` runs all three. Offline evaluation uses the same object.
 """
 
-from dataclasses import dataclass, field
 from datetime import datetime
 import logging
 from pathlib import Path
+import threading
 import time
 from typing import Literal
 
@@ -24,10 +27,10 @@ import numpy as np
 from overlapnet_ros.core.detection.checkpoints import (CheckpointError, CheckpointStore,
                                                        model_fingerprint)
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
-from overlapnet_ros.core.detection.loop_record import LoopClosure
 from overlapnet_ros.core.detection.loops import verify_ranked
-from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig, OdometryEstimate
+from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig
 from overlapnet_ros.core.detection.scan_store import ScanStore
+from overlapnet_ros.core.detection.scans import EmbeddedScan, SearchResult, TrackedScan
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
 from overlapnet_ros.core.detection.verification import VerificationConfig, Verifier
 from overlapnet_ros.core.images.projection import ProjectionConfig
@@ -60,48 +63,6 @@ class DetectorConfig(BaseModel):
     cache: FeatureCacheConfig = FeatureCacheConfig()
     selector: SelectorConfig = SelectorConfig()
     verification: VerificationConfig = VerificationConfig()
-
-
-@dataclass
-class EmbeddedScan:
-    """
-    A scan after intake: its points, stamp and (128, W') leg embedding.
-
-    point_times: (N,) per-point times normalised to [0, 1] for KISS-ICP deskewing, or None.
-    """
-
-    index: int
-    stamp: float
-    points: np.ndarray
-    feature: torch.Tensor
-    embed_ms: float
-    point_times: np.ndarray | None = None
-
-
-@dataclass
-class SearchResult:
-    """
-    What the search did for one scan.
-
-    loop: the verified constraint, or None. odometry: the estimate (None without odometry).
-    n_gated / n_evaluated: candidates past the gate and scored by the heads. When
-    ``keep_scores``: candidate scan indices, overlaps, yaws and Mahalanobis distances.
-    verifications: ICP outcomes tried, best candidate first. timings_ms: per stage.
-    """
-
-    index: int
-    stamp: float
-    loop: LoopClosure | None = None
-    odometry: OdometryEstimate | None = None
-    n_gated: int = 0
-    n_evaluated: int = 0
-    candidate_indices: np.ndarray | None = None
-    overlaps: np.ndarray | None = None
-    yaws_deg: np.ndarray | None = None
-    mahalanobis: np.ndarray | None = None
-    match_index: int | None = None
-    verifications: list = field(default_factory=list)
-    timings_ms: dict = field(default_factory=dict)
 
 
 class _Heads:
@@ -158,8 +119,9 @@ class LoopDetector:
         self.cache, self.scans = FeatureCache(shape, c.cache), ScanStore()
         self._restore(shape, model_fingerprint(model))
         self.n_offered = int(self.cache.scan_indices.max()) + 1 if len(self.cache) else 0
-        self.counters = {'scans': 0, 'no_odometry': 0, 'gated': 0, 'evaluated': 0,
-                         'loops': 0, 'rejected': 0}
+        self.counters = {'tracked': 0, 'scans': 0, 'no_odometry': 0, 'gated': 0,
+                         'evaluated': 0, 'loops': 0, 'rejected': 0}
+        self._lock = threading.Lock()  # the cache and stored clouds: tracker vs search
 
     def embed(self, points: np.ndarray, stamp: float,
               point_times: np.ndarray | None = None) -> EmbeddedScan:
@@ -177,50 +139,79 @@ class LoopDetector:
         return EmbeddedScan(index, float(stamp), points, feature,
                             1e3 * (time.perf_counter() - start), point_times)
 
-    def search(self, scan: EmbeddedScan) -> SearchResult:
-        """Odometry, gate, heads, ranking and ICP for one embedded scan, then cache it."""
-        c = self.config
-        result = SearchResult(scan.index, scan.stamp)
-        result.timings_ms['embed'] = scan.embed_ms
+    def track(self, scan: EmbeddedScan) -> TrackedScan:
+        """
+        Odometry of one embedded scan, then its entry in the feature cache.
+
+        Every scan, in order: a node runs it apart from ``search``, which may skip scans
+        under load without leaving a gap in the odometry or the cache.
+        """
         tick = time.perf_counter()
         estimate = self.odometry.update(scan.points[:, :3], scan.stamp, scan.point_times)
-        result.odometry = estimate
+        if estimate is None and self.config.odometry.source != 'none':
+            self.counters['no_odometry'] += 1
         pose = None if estimate is None else estimate.pose
         cov = None if estimate is None else estimate.cumulative_cov
-        if estimate is None and c.odometry.source != 'none':
-            self.counters['no_odometry'] += 1
-        tock = time.perf_counter()
-        result.timings_ms['odometry'] = 1e3 * (tock - tick)
+        odometry_ms = 1e3 * (time.perf_counter() - tick)
+        with self._lock:
+            self._remember(scan, pose, cov)
+        self.counters['tracked'] += 1
+        return TrackedScan(scan, estimate, pose, cov, odometry_ms)
 
-        gate = self.selector.gate(self.cache, scan.index, pose, cov)
-        result.n_gated = len(gate.rows)
+    def search(self, scan: EmbeddedScan | TrackedScan) -> SearchResult:
+        """Gate, heads, ranking and ICP for one scan (``track`` first if not yet tracked)."""
+        c = self.config
+        tracked = scan if isinstance(scan, TrackedScan) else self.track(scan)
+        scan = tracked.scan
+        result = SearchResult(scan.index, scan.stamp, odometry=tracked.odometry)
+        result.timings_ms.update(embed=scan.embed_ms, odometry=tracked.odometry_ms)
+        tock = time.perf_counter()
+        with self._lock:  # rows shift when the tracker appends: read them together
+            gate = self.selector.gate(self.cache, scan.index, tracked.pose, tracked.cov)
+            rows = gate.rows
+            features = [self.cache.features(rows[i:i + c.head_batch])
+                        for i in range(0, len(rows), c.head_batch)]
+            indices = self.cache.scan_indices[rows] if len(rows) else np.zeros(0, int)
+            stamps = self.cache.stamps[rows]
+        result.n_gated = len(rows)
         overlaps, yaws = np.zeros(0), np.zeros(0)
-        if len(gate.rows):
-            parts = [self.heads.match(scan.feature,
-                                      self.cache.features(gate.rows[i:i + c.head_batch]))
-                     for i in range(0, len(gate.rows), c.head_batch)]
+        if len(rows):
+            parts = [self.heads.match(scan.feature, batch) for batch in features]
             overlaps = np.concatenate([p[0] for p in parts])
             yaws = np.concatenate([p[1] for p in parts])
         result.n_evaluated = len(overlaps)
         tick = time.perf_counter()
         result.timings_ms['heads'] = 1e3 * (tick - tock)
-        indices = self.cache.scan_indices[gate.rows] if len(gate.rows) else np.zeros(0, int)
         if c.keep_scores:
             result.candidate_indices, result.overlaps = indices, overlaps
             result.yaws_deg, result.mahalanobis = yaws, gate.mahalanobis
 
         found = verify_ranked(
-            self.selector.rank(overlaps, gate.mahalanobis), indices,
-            self.cache.stamps[gate.rows], overlaps, yaws, scan.stamp,
-            lambda match, yaw: self.verifier.verify(scan.points, self.scans[match], yaw),
+            self.selector.rank(overlaps, gate.mahalanobis), indices, stamps, overlaps, yaws,
+            scan.stamp,
+            lambda match, yaw: self.verifier.verify(scan.points, self._cloud(match), yaw),
             c.verify_top)
         result.loop, result.match_index = found.loop, found.match_index
         result.verifications = found.verifications
         result.timings_ms['verify'] = 1e3 * (time.perf_counter() - tick)
-        self._remember(scan, pose, cov)
         self._count(result)
         self._maybe_checkpoint()
         return result
+
+    def _cloud(self, scan_index: int) -> np.ndarray:
+        """Return a stored cloud; empty when the cache dropped it since the gate."""
+        with self._lock:
+            cloud = self.scans.get(scan_index)
+        return np.zeros((0, 3), np.float32) if cloud is None else cloud
+
+    def session_pose(self, scan_index: int) -> np.ndarray | None:
+        """Return the odometry pose (4, 4) of a cached scan of this session, or None."""
+        with self._lock:
+            rows = np.flatnonzero(self.cache.scan_indices == scan_index)
+            if not len(rows) or self.cache.sessions[rows[0]] != self.cache.session:
+                return None  # another session's odometry frame
+            pose = self.cache.poses[rows[0]]
+        return pose if np.all(np.isfinite(pose)) else None
 
     def process(self, points: np.ndarray, stamp: float,
                 point_times: np.ndarray | None = None) -> SearchResult:
@@ -284,6 +275,7 @@ class LoopDetector:
         store = CheckpointStore(directory) if directory is not None else self.store
         if store is None:
             return None
-        folder = store.write(self.cache, self.scans, self.fingerprint)
+        with self._lock:
+            folder = store.write(self.cache, self.scans, self.fingerprint)
         self._checkpointed = (self.counters['scans'], time.monotonic())
         return folder

@@ -110,24 +110,27 @@ def project(points: np.ndarray, config: ProjectionConfig | None = None) -> Range
     xyz = points[:, :3]
     rng = np.sqrt(np.einsum('ij,ij->i', xyz, xyz))
     # NaN/inf coordinates give a NaN/inf range, which fails both comparisons.
-    keep = np.flatnonzero((rng > config.min_range_m) & (rng < config.max_range_m))
-    kept, rng = points[keep], rng[keep]
-    rows, cols = _pixels(kept[:, :3], rng, config)
+    keep = (rng > config.min_range_m) & (rng < config.max_range_m)
     h, w = config.height, config.width
+    with np.errstate(invalid='ignore', divide='ignore'):
+        rows, cols = _pixels(xyz, rng, config)
+    # Every point gets a bin; the points filtered out share an extra one, h * w. Copying
+    # only the winners at the end is cheaper than copying the kept points first.
     flat = rows * w + cols
+    flat[~keep] = h * w
 
     # Nearest point wins: the minimum range per pixel, then the points that attain it.
-    best = np.full(h * w, np.inf, dtype=np.float32)
+    best = np.full(h * w + 1, np.inf, dtype=np.float32)
     np.minimum.at(best, flat, rng)
-    winner = np.flatnonzero(rng == best[flat])
+    winner = np.flatnonzero((rng == best[flat]) & keep)
     flat = flat[winner]
 
     range_image = np.full(h * w, -1.0, dtype=np.float32)
     range_image[flat] = rng[winner]
     vertex = np.full((h * w, 3), -1.0, dtype=np.float32)
-    vertex[flat] = kept[winner, :3]
+    vertex[flat] = xyz[winner]
     intensity = np.full(h * w, -1.0, dtype=np.float32)
-    intensity[flat] = kept[winner, 3] if points.shape[1] == 4 else 0.0
+    intensity[flat] = points[winner, 3] if points.shape[1] == 4 else 0.0
     range_image = range_image.reshape(h, w)
     vertex = vertex.reshape(h, w, 3)
     return RangeImages(range_m=range_image, vertex=vertex,

@@ -14,6 +14,7 @@ messages around it.
 
 from dataclasses import dataclass, field
 import logging
+import threading
 
 import numpy as np
 from overlapnet_ros.core.detection.odometry.config import OdometryConfig
@@ -54,7 +55,11 @@ class TopicOdometryStats:
 
 
 class TopicOdometry:
-    """Odometry from buffered nav_msgs/Odometry messages; same ``update`` as KissOdometry."""
+    """
+    Odometry from buffered nav_msgs/Odometry messages; same ``update`` as KissOdometry.
+
+    Thread-safe: a subscription may add messages while another thread updates.
+    """
 
     def __init__(self, config: OdometryConfig | None = None):
         self.config = config or OdometryConfig(source='topic')
@@ -68,6 +73,7 @@ class TopicOdometry:
         self._last_cov: np.ndarray | None = None  # previous message's usable ROS covariance
         self._previous: OdometryEstimate | None = None
         self.stats = TopicOdometryStats()
+        self._lock = threading.RLock()
 
     @property
     def latest_stamp(self) -> float:
@@ -82,6 +88,10 @@ class TopicOdometry:
         pose. A covariance that is None, zero, non-finite or otherwise unusable is replaced
         by the drift model for the step (``FALLBACKS``; logged once per kind).
         """
+        with self._lock:
+            return self._add_message(stamp, pose, cov_ros)
+
+    def _add_message(self, stamp, pose, cov_ros) -> bool:
         pose = np.asarray(pose, dtype=np.float64)
         if (not np.isfinite(stamp) or stamp <= self.latest_stamp
                 or pose.shape != (4, 4) or not np.all(np.isfinite(pose))):
@@ -208,6 +218,10 @@ class TopicOdometry:
         The increment is relative to the previous matched scan, its covariance the chain
         between the two: world_to_body(P - P_prev).
         """
+        with self._lock:
+            return self._update(stamp)
+
+    def _update(self, stamp: float) -> OdometryEstimate | None:
         found = self.lookup(stamp)
         if found is None:
             self.stats.scans_unmatched += 1
