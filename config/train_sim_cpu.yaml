@@ -11,6 +11,9 @@ data:
     pairs_per_bin: 300
   val_max_pairs: 400      # pair validation; the retrieval protocol runs on both drives too
 
+model:
+  descriptor_dim: 0       # stage 1 has no descriptor head (stage 2 adds it)
+
 optim:
   lr: 0.0002
   lr_decay: 0.9           # per epoch of 500 steps
@@ -20,3 +23,4 @@ optim:
 
 runtime:
   checkpoint_every_steps: 100
+  threads: 1              # 2 busy cores: 0.76 s a step with 1 thread, 4.6 s with 2

@@ -205,3 +205,36 @@ def test_shipped_model_matches_a_real_scan_turned_all_round(kitti_dir, frame):
           f'{overlap.min():.3f}-{overlap.max():.3f}')
     assert error.max() <= 1.0, dict(zip(angles, np.round(error, 2)))
     assert overlap[0] - overlap.min() <= 0.05, dict(zip(angles, np.round(overlap, 3)))
+
+
+def test_shipped_model_on_the_90_pairs_of_the_real_kitti_sample(kitti_dir):
+    """
+    Overlap and yaw of the default model on all ordered pairs of the 10 KITTI 00 scans.
+
+    Ground truth by eq. 3 (overlaps 0.49-0.83). Measured: MAE 0.099, correlation 0.957, yaw
+    error mean 0.54 / max 1.66 deg (MODEL_CARD.md); the bounds leave a small margin.
+    """
+    from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
+    from overlapnet_ros.core.network.checkpoint import load_checkpoint
+    from overlapnet_ros.data.kitti import KittiSequence
+    model = load_checkpoint(default_weights_path())
+    fast = FastOverlapNet(model)
+    sequence = KittiSequence(kitti_dir)
+    scans = [sequence[i] for i in range(len(sequence))]
+    features = fast.embed(np.stack([scan_input(scan, model.config) for scan in scans]))
+    truth, predicted = [], []
+    for i in range(len(scans)):
+        overlap, yaw = fast.overlap_and_yaw(features[i], features)
+        for j in range(len(scans)):
+            if i != j:
+                truth.append(overlap_and_yaw(scans[i], sequence.poses[i], scans[j],
+                                             sequence.poses[j]))
+                predicted.append((overlap[j], yaw[j]))
+    truth, predicted = np.array(truth), np.array(predicted)
+    mae = np.abs(predicted[:, 0] - truth[:, 0]).mean()
+    correlation = np.corrcoef(predicted[:, 0], truth[:, 0])[0, 1]
+    yaw_error = np.abs(wrap_deg(predicted[:, 1] - truth[:, 1]))
+    print(f'\n{len(truth)} pairs: overlap MAE {mae:.3f}, correlation {correlation:.3f}, yaw '
+          f'error mean {yaw_error.mean():.2f} max {yaw_error.max():.2f} deg')
+    assert mae <= 0.12 and correlation >= 0.9
+    assert yaw_error.mean() <= 1.0 and yaw_error.max() <= 2.5

@@ -15,35 +15,26 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 import numpy as np
-from overlapnet_ros.core.detection.loop_record import LoopClosure
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.mapping.trajectory import ate_rmse, read_kitti, read_tum
-from overlapnet_ros.ros.messages import (loop_closure_to_message, matrix_to_pose, path_to_arrays,
-                                         pose_to_matrix, seconds_to_stamp, stamp_to_seconds)
+from overlapnet_ros.ros.messages import path_to_arrays, pose_to_matrix, stamp_to_seconds
 import pytest
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from scipy.spatial.transform import Rotation
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
-from test_pose_graph_node import participant, spin_until, start_node, stop
+from test_pose_graph_node import (loop_message as pose_graph_loop, odometry_message, participant,
+                                  se3, spin_until, start_node, stop)
 
 DOMAIN = 42  # test_pose_graph_node.py has 41
 T0 = 1700000000.0
 SIDE, LAPS = 40, 3
 PER_LAP = 4 * SIDE
 CONSTANT_COV = np.diag([0.01] * 3 + [1e-4] * 3)  # what the test drive published, ROS order
-LOOP_COV = np.diag([0.05 ** 2] * 3 + [0.005 ** 2] * 3)
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 WARNING = 'odometry covariance'  # the start of the node's one fallback warning
-
-
-def se3(yaw, xyz):
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_euler('z', yaw).as_matrix()
-    out[:3, 3] = xyz
-    return out
 
 
 def three_laps():
@@ -64,20 +55,9 @@ def three_laps():
     return gt, np.array(odometry)
 
 
-def odometry_message(k, pose, cov):
-    msg = Odometry()
-    msg.header.stamp = seconds_to_stamp(T0 + 0.1 * k)
-    msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
-    msg.pose.pose = matrix_to_pose(pose)
-    msg.pose.covariance = np.asarray(cov, dtype=np.float64).ravel().tolist()
-    return msg
-
-
 def loop_message(gt, query):
     match = query % PER_LAP
-    return loop_closure_to_message(LoopClosure(
-        T0 + 0.1 * query, T0 + 0.1 * match, 0.7, 0.0, 0.9,
-        lie.inverse(gt[match]) @ gt[query], LOOP_COV))
+    return pose_graph_loop(gt, query, match, rel=lie.inverse(gt[match]) @ gt[query])
 
 
 @pytest.fixture
