@@ -62,6 +62,7 @@ detector:
         max_threads: 0
         initial_threshold_m: 2.0
         min_motion_m: 0.1
+        worker_process: true             # KISS-ICP in a child process (frees the GIL)
       topic:                             # odometry_source: topic
         stamp_tolerance_s: 0.05
         interpolate: true

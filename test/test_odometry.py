@@ -202,6 +202,27 @@ def _planar_track(n, rate_hz=100.0):
     return stamps, lie.exp(xi)
 
 
+def test_kiss_icp_in_a_worker_process_gives_the_same_chain(kitti_dir):
+    """The node's KISS-ICP child process: the same poses and covariances as in-process."""
+    from overlapnet_ros.core.detection.odometry.process import ProcessOdometry
+    kitti = KittiSequence(kitti_dir)
+    here = get_odometry(OdometryConfig())
+    child = get_odometry(OdometryConfig(internal={'worker_process': True}))
+    assert isinstance(child, ProcessOdometry)
+    try:
+        for i in range(len(kitti)):
+            a = here.update(kitti[i][:, :3], 0.1 * i)
+            b = child.update(kitti[i][:, :3], 0.1 * i)
+            np.testing.assert_allclose(b.pose, a.pose, atol=1e-9)
+            np.testing.assert_allclose(b.cumulative_cov, a.cumulative_cov, atol=1e-12)
+        with pytest.raises(RuntimeError, match='odometry process: '):
+            child.update(np.zeros((0, 2)), 1.0)  # a bad scan is the child's error, raised here
+        assert child.update(kitti[0][:, :3], 1.1) is not None  # and the child goes on
+    finally:
+        child.close()
+    child.close()  # idempotent
+
+
 def test_topic_odometry_matches_and_interpolates_stamps():
     stamps, poses = _planar_track(101)
     sigma = np.diag([0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3]) ** 2

@@ -107,13 +107,12 @@ def run(args) -> int:
     print(f'[2/5] ground truth: {len(truth_queries)} scans revisit a place seen >= '
           f'{args.exclude_recent} scans earlier (overlap > 0.3)')
 
-    # The gate and the odometry's drift model are the shipped defaults (config/detector.yaml).
-    # max_candidates (nearest in the gate), one ICP try per scan and a long queue let the
-    # search keep up with the replay: the internal odometry runs in the search, and a
-    # dropped scan leaves it a gap.
+    # The gate, the odometry and its drift model are the shipped defaults (config/detector.yaml).
+    # max_candidates (nearest in the gate) and one ICP try per scan let the search keep up
+    # with the replay on two cores; a bag replay is RELIABLE.
     params = {'weights': str(weights), 'cloud_reliability': 'reliable',
               'exclude_recent': args.exclude_recent, 'threads': 1,
-              'max_candidates': args.max_candidates, 'verify_top': 1, 'queue_size': 100}
+              'max_candidates': args.max_candidates, 'verify_top': 1}
     print(f'[3/5] replaying the bag at {args.rate}x into the detector and pose_graph nodes '
           f'(logs in {out})')
     run_result = run_nodes_on_bag(out / 'bag', out, params, args.rate, len(sequence))

@@ -270,6 +270,7 @@ class DetectorNode(Node):
             time.sleep(0.01)
         untracked = self.tracker.stop()
         discarded = self.worker.stop()
+        getattr(self.detector.odometry, 'close', lambda: None)()  # the KISS-ICP process
         summary = (f'{self.tracker.processed} scans tracked, {self.worker.processed} '
                    f'searched, {discarded} waiting searches discarded at shutdown')
         if untracked:

@@ -31,6 +31,9 @@ class InternalOdometryConfig(BaseModel):
     max_threads: int = Field(0, ge=0, description='0: all cores')
     initial_threshold_m: float = Field(2.0, gt=0)
     min_motion_m: float = Field(0.1, ge=0)
+    worker_process: bool = Field(
+        False, description='run KISS-ICP in a child process, off the GIL of intake and search '
+        '(the node does by default)')
 
 
 class TopicOdometryConfig(BaseModel):
