@@ -16,9 +16,9 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 from overlapnet_ros.core.detection.checkpoints import CheckpointStore, LATEST
 from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
 from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
 from overlapnet_ros.core.network.model import OverlapNet
 from overlapnet_ros.data.kitti import KittiSequence
@@ -166,4 +166,7 @@ def test_kill_9_at_random_instants_loses_at_most_the_scans_since_the_last_checkp
     before = set(detector.cache.scan_indices.tolist())
     result = detector.process(kitti[0], 5000.0)
     assert result.loop is not None and result.match_index in before
-    np.testing.assert_allclose(result.loop.pose[:3, 3], 0.0, atol=0.05)
+    # the child cached KITTI scan k % 10 as scan index k: the loop's pose is that pair's
+    frame = result.match_index % len(kitti)
+    shift, angle = pose_error(result.loop.pose, relative_pose(kitti.poses[frame], kitti.poses[0]))
+    assert shift < 0.3 and angle < 2.0, (frame, shift, angle)

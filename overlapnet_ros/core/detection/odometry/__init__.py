@@ -1,10 +1,11 @@
 """
 Odometry with covariance for the loop-closure gate (paper eq. 13-15).
 
-Sources: KISS-ICP on the scans (``internal``, kiss.py; in a worker process: process.py), a SLAM stack's ``nav_msgs/Odometry``
-stream matched to scans by stamp (``topic``, topic.py), or none (place recognition). Every
-source has ``update(points, stamp, point_times) -> OdometryEstimate | None``. Every increment
-covariance includes the drift model (drift.py), a random walk per metre and per radian.
+Sources: KISS-ICP on the scans (``internal``, kiss.py; in a worker process: process.py), a
+SLAM stack's ``nav_msgs/Odometry`` stream matched to scans by stamp (``topic``, topic.py), or
+none (place recognition). Every source has ``update(points, stamp, point_times) ->
+OdometryEstimate | None``. Every increment covariance includes the drift model (drift.py), a
+random walk per metre and per radian.
 """
 
 from overlapnet_ros.core.detection.odometry.config import (InternalOdometryConfig, OdometryConfig,
