@@ -84,6 +84,7 @@ detector:
       keyframe_angle_deg: 10.0           # ... or turned 10 deg since the last cached one
     verification:                        # yaw-seeded ICP
       max_range_m: 100.0
+      worker_process: true               # the ICP in a child process (frees the GIL)
       candidate_voxel_m: 0.75            # stored clouds: 1.5 x the finest stage voxel
       candidate_dtype: float16           # float16 | float32
       query_voxel_m: 0.25

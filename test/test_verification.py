@@ -161,3 +161,25 @@ def test_module_level_verify_on_a_near_pair(kitti):
 def test_stage_lists_must_agree():
     with pytest.raises(ValueError):
         VerificationConfig(stage_voxels_m=(1.0, 0.5), stage_kernels=(1.0,))
+
+
+def test_verification_in_a_worker_process_gives_the_same_result(kitti_dir):
+    """The node's ICP child process: the same pose, fitness and decision, stats kept here."""
+    from overlapnet_ros.core.detection.verification import make_verifier, ProcessVerifier
+    kitti = KittiSequence(kitti_dir)
+    here = make_verifier(VerificationConfig())
+    child = make_verifier(VerificationConfig(worker_process=True))
+    assert isinstance(child, ProcessVerifier)
+    try:
+        for query, match in ((5, 2), (9, 0)):
+            stored = here.prepare_scan(kitti[match])
+            a = here.verify(kitti[query], stored, 3.0)
+            b = child.verify(kitti[query], stored, 3.0)
+            assert (a.accepted, a.reason) == (b.accepted, b.reason)
+            np.testing.assert_allclose(b.pose, a.pose, atol=1e-6)
+            assert b.fitness == pytest.approx(a.fitness, abs=1e-9)
+        assert child.stats.verified == 2 and child.stats.accepted == here.stats.accepted
+        with pytest.raises(RuntimeError, match='verification process: '):
+            child.verify(np.zeros((0, 2)), stored)
+    finally:
+        child.close()

@@ -270,7 +270,8 @@ class DetectorNode(Node):
             time.sleep(0.01)
         untracked = self.tracker.stop()
         discarded = self.worker.stop()
-        getattr(self.detector.odometry, 'close', lambda: None)()  # the KISS-ICP process
+        for part in (self.detector.odometry, self.detector.verifier):  # worker processes
+            getattr(part, 'close', lambda: None)()
         summary = (f'{self.tracker.processed} scans tracked, {self.worker.processed} '
                    f'searched, {discarded} waiting searches discarded at shutdown')
         if untracked:

@@ -23,8 +23,10 @@ NOT_PARAMETERS = ('keep_scores',)  # evaluation only
 # Where the node's default differs from the core's: intake and search call torch from two
 # threads at once, and a shared multi-thread pool then stalls (measured on 2 busy cores:
 # leg p50 9 ms with 1 thread, 590 ms with 2).
-# KISS-ICP holds the GIL while it registers: the node runs it in a child process.
-NODE_DEFAULTS = {'threads': 1, 'odometry.internal.worker_process': True}
+# KISS-ICP holds the GIL while it registers: the node runs the odometry and the loop
+# verification in child processes.
+NODE_DEFAULTS = {'threads': 1, 'odometry.internal.worker_process': True,
+                 'verification.worker_process': True}
 DESCRIPTIONS = {
     'weights': "OverlapNet checkpoint; '': the shipped overlapnet_ros/models/default.pt",
     'device': 'cpu | cuda: where the leg and the heads run',

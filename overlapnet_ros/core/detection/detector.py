@@ -32,7 +32,7 @@ from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig
 from overlapnet_ros.core.detection.scan_store import ScanStore
 from overlapnet_ros.core.detection.scans import EmbeddedScan, SearchResult, TrackedScan
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
-from overlapnet_ros.core.detection.verification import VerificationConfig, Verifier
+from overlapnet_ros.core.detection.verification import make_verifier, VerificationConfig
 from overlapnet_ros.core.images.projection import ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
 import torch
@@ -114,7 +114,7 @@ class LoopDetector:
         self.heads = _Heads(model, c.device)
         self.odometry = get_odometry(c.odometry)
         self.selector = CandidateSelector(c.selector)
-        self.verifier = Verifier(c.verification)
+        self.verifier = make_verifier(c.verification)
         shape = (128, model.config.feature_width)
         self.cache, self.scans = FeatureCache(shape, c.cache), ScanStore()
         self._restore(shape, model_fingerprint(model))

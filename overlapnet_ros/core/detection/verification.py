@@ -18,6 +18,7 @@ import time
 from typing import Literal
 
 import numpy as np
+from overlapnet_ros.core.detection.remote import Remote
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -29,6 +30,9 @@ class VerificationConfig(BaseModel):
     model_config = ConfigDict(extra='forbid')
 
     max_range_m: float = Field(100.0, gt=0, description='points farther are ignored')
+    worker_process: bool = Field(
+        False, description='run the ICP in a child process, off the GIL of intake and '
+        'odometry (the node does by default)')
     candidate_voxel_m: float = Field(
         0.75, gt=0, description='voxel of the stored candidate points (prepare_scan); up to '
         '1.5 x the finest stage voxel the result is that of the full scan')
@@ -238,16 +242,45 @@ class Verifier:
         return self._finish(reason == 'accepted', pose, fitness, rmse, cov, reason, start)
 
     def _finish(self, accepted, pose, fitness, rmse, cov, reason, start):
-        elapsed = time.perf_counter() - start
+        return self._record(Verification(accepted, pose, float(fitness), float(rmse), cov,
+                                         reason, time.perf_counter() - start))
+
+    def _record(self, result: Verification) -> Verification:
         s = self.stats
         s.verified += 1
-        s.total_time_s += elapsed
-        if accepted:
+        s.total_time_s += result.time_s
+        if result.accepted:
             s.accepted += 1
         else:
-            name = f'rejected_{reason}'
+            name = f'rejected_{result.reason}'
             setattr(s, name, getattr(s, name) + 1)
-        return Verification(accepted, pose, float(fitness), float(rmse), cov, reason, elapsed)
+        return result
+
+
+class ProcessVerifier(Verifier):
+    """The same verification with the ICP in a child process (``core.detection.remote``)."""
+
+    def __init__(self, config: VerificationConfig | None = None):
+        super().__init__(config)
+        self._remote = Remote('overlapnet_ros.core.detection.verification:Verifier',
+                              (self.config,), name='verification process')
+
+    def verify(self, query_points: np.ndarray, candidate_points: np.ndarray,
+               yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None) -> Verification:
+        """``Verifier.verify`` in the child; the stats are kept here."""
+        query = np.ascontiguousarray(np.asarray(query_points)[:, :3], dtype=np.float32)
+        return self._record(self._remote.call('verify', query, np.asarray(candidate_points),
+                                              float(yaw_deg), initial_guess))
+
+    def close(self):
+        """Stop the child (idempotent)."""
+        self._remote.close()
+
+
+def make_verifier(config: VerificationConfig | None = None) -> Verifier:
+    """Return a ProcessVerifier when ``config.worker_process``, else a Verifier."""
+    config = config or VerificationConfig()
+    return ProcessVerifier(config) if config.worker_process else Verifier(config)
 
 
 def verify(query_points: np.ndarray, candidate_points: np.ndarray, yaw_deg: float = 0.0,

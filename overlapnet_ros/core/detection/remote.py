@@ -1,0 +1,89 @@
+"""
+An object that lives in a spawned child process: the node's registrations, off its GIL.
+
+kiss-icp's bindings keep the GIL while they register (odometry 50-110 ms a scan, a loop
+verification 100-500 ms), and so stall the node's other threads. ``Remote`` builds an object
+in a child process (spawned: forking a process with DDS threads is unsafe) and forwards
+method calls over a pipe; the caller blocks in ``recv``, which releases the GIL. Results,
+arguments and errors travel by pickle; an exception in the child is raised in the caller as
+a RuntimeError carrying its message, and the child goes on.
+"""
+
+import importlib
+import multiprocessing
+
+
+def _serve(connection, factory: str, args: tuple):
+    """Child: build ``factory(*args)``, then answer (method, args) requests until None."""
+    try:
+        module, name = factory.split(':')
+        target = getattr(importlib.import_module(module), name)(*args)
+        connection.send(('ready', None))
+    except Exception as error:  # a bad configuration: say so to the parent
+        connection.send(('error', f'{type(error).__name__}: {error}'))
+        return
+    while True:
+        try:
+            request = connection.recv()
+        except EOFError:  # the parent went away
+            return
+        if request is None:
+            return
+        method, call_args = request
+        try:
+            connection.send(('ok', getattr(target, method)(*call_args)))
+        except Exception as error:
+            connection.send(('error', f'{type(error).__name__}: {error}'))
+
+
+class Remote:
+    """``factory(*args)`` ('module:callable') built in a child process; ``call`` its methods."""
+
+    def __init__(self, factory: str, args: tuple = (), name: str = 'remote',
+                 start_timeout_s: float = 60.0):
+        self.name = name
+        context = multiprocessing.get_context('spawn')
+        self._connection, child = context.Pipe()
+        self._process = context.Process(target=_serve, name=name, daemon=True,
+                                        args=(child, factory, args))
+        self._process.start()
+        child.close()
+        if not self._connection.poll(start_timeout_s):
+            self.close()
+            raise RuntimeError(f'{name}: the worker process did not start in {start_timeout_s} s')
+        try:
+            kind, message = self._connection.recv()
+        except EOFError:
+            self.close()
+            raise RuntimeError(f'{name}: the worker process exited at start (spawned processes '
+                               're-run the main module: does it lack an `if __name__ == '
+                               "'__main__'` guard?)") from None
+        if kind != 'ready':
+            self.close()
+            raise ValueError(f'{name}: {message}')
+
+    def call(self, method: str, *args):
+        """Run ``method(*args)`` in the child; returns its result or raises its error."""
+        self._connection.send((method, args))
+        kind, value = self._connection.recv()
+        if kind == 'error':
+            raise RuntimeError(f'{self.name}: {value}')
+        return value
+
+    def close(self):
+        """Stop the child (idempotent)."""
+        if self._process.is_alive():
+            try:
+                self._connection.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            self._process.join(5.0)
+            if self._process.is_alive():
+                self._process.kill()
+        self._connection.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
