@@ -16,6 +16,7 @@ Three stages, so a node can keep scan intake and odometry off the loop search:
 ``process(points, stamp)`` runs all three. Offline evaluation uses the same object.
 """
 
+import ctypes
 from datetime import datetime
 import logging
 from pathlib import Path
@@ -38,6 +39,15 @@ from pydantic import BaseModel, ConfigDict, Field
 import torch
 
 LOG = logging.getLogger(__name__)
+TRIM_EVERY = 100  # tracked scans between heap trims (release_freed_memory)
+
+
+def release_freed_memory():
+    """Hand freed heap pages back to the OS (glibc's malloc_trim; a no-op elsewhere)."""
+    try:
+        ctypes.CDLL('libc.so.6').malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 class DetectorConfig(BaseModel):
@@ -156,6 +166,10 @@ class LoopDetector:
         with self._lock:
             self._remember(scan, pose, cov)
         self.counters['tracked'] += 1
+        if self.counters['tracked'] % TRIM_EVERY == 0:
+            # per-scan clouds and tensors of varying size leave the heap fragmented: without
+            # this, RSS grew 3x faster than the cache on a 700-scan drive (README)
+            release_freed_memory()
         return TrackedScan(scan, estimate, pose, cov, odometry_ms)
 
     def search(self, scan: EmbeddedScan | TrackedScan) -> SearchResult:
@@ -169,14 +183,16 @@ class LoopDetector:
         with self._lock:  # rows shift when the tracker appends: read them together
             gate = self.selector.gate(self.cache, scan.index, tracked.pose, tracked.cov)
             rows = gate.rows
-            features = [self.cache.features(rows[i:i + c.head_batch])
-                        for i in range(0, len(rows), c.head_batch)]
+            # still encoded (uint8: a quarter of float32); decoded one batch at a time below
+            batches = [self.cache.encoded(rows[i:i + c.head_batch])
+                       for i in range(0, len(rows), c.head_batch)]
             indices = self.cache.scan_indices[rows] if len(rows) else np.zeros(0, int)
             stamps = self.cache.stamps[rows]
         result.n_gated = len(rows)
         overlaps, yaws = np.zeros(0), np.zeros(0)
         if len(rows):
-            parts = [self.heads.match(scan.feature, batch) for batch in features]
+            parts = [self.heads.match(scan.feature, self.cache.codec.decode(batch))
+                     for batch in batches]
             overlaps = np.concatenate([p[0] for p in parts])
             yaws = np.concatenate([p[1] for p in parts])
         result.n_evaluated = len(overlaps)

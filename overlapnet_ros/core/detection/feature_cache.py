@@ -1,14 +1,10 @@
 """
 The feature cache: leg embeddings of past scans with their stamps, poses and covariances.
 
-Embeddings live as rows of preallocated torch tensors (capacity doubles), uint8 per column
-by default (``feature_codec``, half of float16), so the candidates of a query are one
-index_select and a decode, never a re-stack. A keyframe rule keeps a scan only when the
-sensor moved or turned enough; a bound on entries and on bytes (the caller reports the bytes
-it keeps beside each entry, e.g. the stored cloud) with an explicit policy keeps memory
-finite; ``save``/``load`` let a restarted node resume. Entries appended after a ``load``
-belong to a new session: their odometry frame is not the old one, so the selector does not
-gate across sessions.
+Rows of preallocated torch tensors (capacity doubles), uint8 per column by default
+(``feature_codec``): a query's candidates are one index_select and a decode. A keyframe rule
+and bounds on entries and bytes (with what the caller keeps beside them: stored clouds) keep
+memory finite; ``save``/``load`` resume a node, new entries in a new session (no gate across).
 """
 
 from dataclasses import asdict, dataclass
@@ -66,8 +62,8 @@ class FeatureCache:
     """
     Embeddings with per-entry stamp, pose, cumulative covariance, scan index and session.
 
-    feature_shape: shape of one embedding, e.g. (128, 450) for the leg output (C, W').
-    Row arrays (``stamps`` etc.) and ``view()`` are aligned: row r of each is entry r.
+    feature_shape: one embedding's, e.g. (128, 450) (C, W'); row r of the row arrays
+    (``stamps`` etc.) and of ``view()`` is entry r.
     """
 
     def __init__(self, feature_shape, config: FeatureCacheConfig | None = None):
@@ -121,12 +117,16 @@ class FeatureCache:
 
     def view(self) -> torch.Tensor:
         """(N, *feature_shape) float32 embeddings of all entries, decoded (a copy)."""
-        return self.codec.decode({k: t[self._start:self._end] for k, t in self._rows.items()})
+        return self.features(np.arange(len(self)))
+
+    def encoded(self, rows) -> dict:
+        """Return the stored tensors of the given rows, gathered but still encoded."""
+        rows = torch.as_tensor(np.asarray(rows, dtype=np.int64)) + self._start
+        return {k: t.index_select(0, rows) for k, t in self._rows.items()}
 
     def features(self, rows) -> torch.Tensor:
         """(K, *feature_shape) float32 embeddings of the given rows (one gather, decoded)."""
-        rows = torch.as_tensor(np.asarray(rows, dtype=np.int64)) + self._start
-        return self.codec.decode({k: t.index_select(0, rows) for k, t in self._rows.items()})
+        return self.codec.decode(self.encoded(rows))
 
     @property
     def stamps(self) -> np.ndarray:
