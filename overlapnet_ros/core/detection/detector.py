@@ -167,8 +167,8 @@ class LoopDetector:
             self._remember(scan, pose, cov)
         self.counters['tracked'] += 1
         if self.counters['tracked'] % TRIM_EVERY == 0:
-            # per-scan clouds and tensors of varying size leave the heap fragmented: without
-            # this, RSS grew 3x faster than the cache on a 700-scan drive (README)
+            # per-scan clouds and tensors of varying size leave freed heap pages behind:
+            # after 700 scans of a drive, RSS 637 MB without, 476-509 MB with (README)
             release_freed_memory()
         return TrackedScan(scan, estimate, pose, cov, odometry_ms)
 
