@@ -375,14 +375,10 @@ def test_a_burst_sheds_searches_but_the_odometry_and_cache_get_every_scan(
         stamps = T0 + 0.1 * np.arange(len(kitti_scans))
         for scan, stamp in zip(kitti_scans, stamps):
             io.cloud_pub.publish(cloud_message(scan, stamp))
-        try:
-            spin_until(executor, lambda: len(io.odometry) == len(stamps)
-                       and io.count('scans_searched') + io.count('scans_dropped_load')
-                       == len(stamps) and io.count('queue_length') == 0, 120, 'every scan',
-                       process)
-        except BaseException:
-            print(len(io.odometry), io.values())
-            raise
+        spin_until(executor, lambda: len(io.odometry) == len(stamps)
+                   and io.count('scans_searched') + io.count('scans_dropped_load')
+                   == len(stamps) and io.count('queue_length') == 0, 120, 'every scan',
+                   process)
         values = io.values()
         code, log = stop(process, log_path)
     finally:

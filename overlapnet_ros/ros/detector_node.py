@@ -270,8 +270,7 @@ class DetectorNode(Node):
             time.sleep(0.01)
         untracked = self.tracker.stop()
         discarded = self.worker.stop()
-        for part in (self.detector.odometry, self.detector.verifier):  # worker processes
-            getattr(part, 'close', lambda: None)()
+        self.detector.close()  # its worker processes
         summary = (f'{self.tracker.processed} scans tracked, {self.worker.processed} '
                    f'searched, {discarded} waiting searches discarded at shutdown')
         if untracked:

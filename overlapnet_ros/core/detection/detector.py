@@ -220,6 +220,11 @@ class LoopDetector:
             cloud = self.scans.get(scan_index)
         return np.zeros((0, 3), np.float32) if cloud is None else cloud
 
+    def close(self):
+        """Stop the worker processes of the odometry and the verification, if any."""
+        for part in (self.odometry, self.verifier):
+            getattr(part, 'close', lambda: None)()
+
     def session_pose(self, scan_index: int) -> np.ndarray | None:
         """Return the odometry pose (4, 4) of a cached scan of this session, or None."""
         with self._lock:
