@@ -33,6 +33,7 @@ detector:
     persistence_dir: ''                  # atomic checkpoints of the cache here; '': off
     checkpoint_every_scans: 200          # ... after this many searched scans (0: at exit only)
     checkpoint_every_s: 60.0             # ... or this many seconds with new scans (0: off)
+    max_stamp_jump_s: 30.0               # a later stamp waits for 3 in a row (clock glitch)
     # Candidate selection (paper Sec. III-D, IV)
     odometry_source: internal            # internal (KISS-ICP) | topic | none
     exclude_recent: 100                  # scans before the query that are never candidates
@@ -62,6 +63,9 @@ detector:
         max_threads: 0
         initial_threshold_m: 2.0
         min_motion_m: 0.1
+        max_speed_mps: 60.0              # a registration implying more is rejected ...
+        max_turn_rate_dps: 360.0         # ... or more turn rate ...
+        min_inlier_fraction: 0.5         # ... or fewer points within sigma of the map
         worker_process: true             # KISS-ICP in a child process (frees the GIL)
       topic:                             # odometry_source: topic
         stamp_tolerance_s: 0.05

@@ -11,10 +11,11 @@ roll, pitch, yaw), stamps float seconds, latencies milliseconds.
 from collections import deque
 import threading
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Point
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.ros.messages import matrix_to_pose, seconds_to_stamp
+from overlapnet_ros.ros.messages import diagnostic_status, matrix_to_pose, seconds_to_stamp
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
@@ -138,3 +139,25 @@ class StampGaps:
         if not missed:  # a gap would skew the period
             self._steps.append(step)
         return missed
+
+
+def detector_diagnostics(name: str, stamp, values: dict, refused: tuple) -> DiagnosticArray:
+    """
+    Build the detector's /diagnostics: its counters and latencies, WARN with what went wrong.
+
+    refused: the kinds of clouds skipped at intake (counters ``scans_<kind>``).
+    """
+    skipped = sum(values[f'scans_{kind}'] for kind in refused)
+    problems = [f'{n} {what}' for n, what in (
+        (skipped, 'clouds skipped'), (values['scans_dropped_load'], 'scans dropped for load'),
+        (values['scans_dropped_odometry'], 'scans dropped before the odometry'),
+        (values['odometry_errors'], 'odometry errors'),
+        (values['scans_odometry_rejected'], 'scans rejected by the odometry'),
+        (values['scans_missed_upstream'], 'clouds missed upstream (stamp gaps)'),
+        (values['search_errors'], 'search errors')) if n]
+    msg = DiagnosticArray()
+    msg.header.stamp = stamp
+    msg.status = [diagnostic_status(
+        f'{name}: loop closure', name, values, '; '.join(problems) or 'ok',
+        DiagnosticStatus.WARN if problems else DiagnosticStatus.OK)]
+    return msg

@@ -18,20 +18,22 @@ from dataclasses import dataclass
 import sys
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
+from overlapnet_ros.core.detection.admission import ScanRefused
 from overlapnet_ros.core.detection.detector import LoopDetector
 from overlapnet_ros.core.detection.scans import EmbeddedScan, TrackedScan
 # The node's search thread; test_benchmark_detector imports it from here by this name.
 from overlapnet_ros.core.detection.worker import QueueWorker
 from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
 from overlapnet_ros.core.network.checkpoint import default_weights_path
-from overlapnet_ros.ros.detector_messages import (cloud_qos, LatencyWindow, lio_sam_message,
-                                                  loop_marker, odometry_message, StampGaps)
+from overlapnet_ros.ros.detector_messages import (cloud_qos, detector_diagnostics, LatencyWindow,
+                                                  lio_sam_message, loop_marker,
+                                                  odometry_message, StampGaps)
 from overlapnet_ros.ros.detector_parameters import PARAMETERS
-from overlapnet_ros.ros.messages import (diagnostic_status, loop_closure_to_message,
-                                         odometry_to_arrays, stamp_to_seconds)
+from overlapnet_ros.ros.messages import (loop_closure_to_message, odometry_to_arrays,
+                                         stamp_to_seconds)
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -40,6 +42,10 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
 import yaml
+
+# Clouds skipped at intake, by kind (each a /diagnostics counter scans_<kind>).
+REFUSED = ('malformed', 'too_few_points', 'intake_errors', 'bad_stamp', 'stale_stamp',
+           'stamp_jump')
 
 
 @dataclass
@@ -68,8 +74,7 @@ class DetectorNode(Node):
             log = self.get_logger()
             (log.info if self.detector.restored else log.warning)(
                 self.detector.persistence_message)
-        self.counts = dict.fromkeys(('received', 'malformed', 'too_few_points', 'intake_errors',
-                                     'loops_published', 'markers'), 0)
+        self.counts = dict.fromkeys(REFUSED + ('received', 'loops_published', 'markers'), 0)
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
                         ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify')}
@@ -117,6 +122,9 @@ class DetectorNode(Node):
                 return
             scan = self.detector.embed(cloud.points, stamp_to_seconds(msg.header.stamp),
                                        self._point_times(cloud.times))
+        except ScanRefused as error:  # stamp out of order or far ahead
+            self._skip(error.kind, str(error))
+            return
         except ValueError as error:
             self._skip('malformed', str(error))
             return
@@ -136,6 +144,12 @@ class DetectorNode(Node):
         """Odometry thread: every scan, in order; then it is offered to the search."""
         tracked = self.detector.track(item.scan)
         self.latency['odometry'].add(tracked.odometry_ms)
+        if tracked.rejected:  # neither cached nor searched; the chain goes on
+            n = self.detector.counters['odometry_rejected']
+            if n <= 20 or n % 100 == 0:
+                self.get_logger().warning(f'odometry rejected the scan at {item.scan.stamp:.3f}'
+                                          f' s (#{n}): {tracked.rejected}')
+            return
         estimate = tracked.odometry
         if self.odom_pub is not None and estimate is not None:
             self.odom_pub.publish(odometry_message(
@@ -219,9 +233,8 @@ class DetectorNode(Node):
         d, w = self.detector, self.worker
         stats = d.verifier.stats
         values = {'scans_received': self.counts['received'],
-                  'scans_malformed': self.counts['malformed'],
-                  'scans_too_few_points': self.counts['too_few_points'],
-                  'scans_intake_errors': self.counts['intake_errors'],
+                  **{f'scans_{kind}': self.counts[kind] for kind in REFUSED},
+                  'scans_odometry_rejected': d.counters['odometry_rejected'],
                   'scans_tracked': self.tracker.processed,
                   'scans_dropped_odometry': self.tracker.dropped,
                   'odometry_errors': self.tracker.errors,
@@ -246,22 +259,9 @@ class DetectorNode(Node):
         return values
 
     def _publish_diagnostics(self):
-        values = self.diagnostic_values()
-        skipped = (values['scans_malformed'] + values['scans_too_few_points']
-                   + values['scans_intake_errors'])
-        problems = [f'{n} {what}' for n, what in (
-            (skipped, 'clouds skipped'), (values['scans_dropped_load'], 'scans dropped for load'),
-            (values['scans_dropped_odometry'], 'scans dropped before the odometry'),
-            (values['odometry_errors'], 'odometry errors'),
-            (values['scans_missed_upstream'], 'clouds missed upstream (stamp gaps)'),
-            (values['search_errors'], 'search errors')) if n]
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [diagnostic_status(
-            f'{self.get_name()}: loop closure', self.get_name(), values,
-            '; '.join(problems) or 'ok',
-            DiagnosticStatus.WARN if problems else DiagnosticStatus.OK)]
-        self.diag_pub.publish(msg)
+        self.diag_pub.publish(detector_diagnostics(
+            self.get_name(), self.get_clock().now().to_msg(), self.diagnostic_values(),
+            REFUSED))
 
     def close(self) -> str:
         """Track what is waiting, stop both threads, checkpoint (persistence_dir); summary."""

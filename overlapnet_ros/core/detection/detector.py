@@ -25,11 +25,13 @@ import time
 from typing import Literal
 
 import numpy as np
+from overlapnet_ros.core.detection.admission import StampGuard
 from overlapnet_ros.core.detection.checkpoints import (CheckpointError, CheckpointStore,
                                                        model_fingerprint)
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
 from overlapnet_ros.core.detection.loops import verify_ranked
 from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig
+from overlapnet_ros.core.detection.odometry.estimate import OdometryRejected
 from overlapnet_ros.core.detection.scan_store import ScanStore
 from overlapnet_ros.core.detection.scans import EmbeddedScan, SearchResult, TrackedScan
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
@@ -68,6 +70,9 @@ class DetectorConfig(BaseModel):
         '(0: only at shutdown)')
     checkpoint_every_s: float = Field(
         60.0, ge=0, description='... or after this many seconds with new scans (0: never)')
+    max_stamp_jump_s: float = Field(
+        30.0, gt=0, description='a scan stamped further after the last accepted one is '
+        'refused until 3 in a row agree on the new time line (clock glitch vs restart)')
     projection: ProjectionConfig = ProjectionConfig()
     odometry: OdometryConfig = OdometryConfig()
     cache: FeatureCacheConfig = FeatureCacheConfig()
@@ -129,8 +134,9 @@ class LoopDetector:
         self.cache, self.scans = FeatureCache(shape, c.cache), ScanStore()
         self._restore(shape, model_fingerprint(model))
         self.n_offered = int(self.cache.scan_indices.max()) + 1 if len(self.cache) else 0
-        self.counters = {'tracked': 0, 'scans': 0, 'no_odometry': 0, 'gated': 0,
-                         'evaluated': 0, 'loops': 0, 'rejected': 0}
+        self.stamps = StampGuard(c.max_stamp_jump_s)
+        self.counters = {'tracked': 0, 'scans': 0, 'no_odometry': 0, 'odometry_rejected': 0,
+                         'gated': 0, 'evaluated': 0, 'loops': 0, 'rejected': 0}
         self._lock = threading.Lock()  # the cache and stored clouds: tracker vs search
 
     def embed(self, points: np.ndarray, stamp: float,
@@ -142,6 +148,7 @@ class LoopDetector:
         """
         from overlapnet_ros.core.images.channels import scan_input
         start = time.perf_counter()
+        self.stamps.check(float(stamp))  # ScanRefused: never reaches odometry or cache
         image = scan_input(points, self.model_config, projection=self.config.projection)
         feature = self.heads.embed(image)
         index = self.n_offered
@@ -158,11 +165,14 @@ class LoopDetector:
         """
         tick = time.perf_counter()
         estimate = self.odometry.update(scan.points[:, :3], scan.stamp, scan.point_times)
+        odometry_ms = 1e3 * (time.perf_counter() - tick)
+        if isinstance(estimate, OdometryRejected):  # noise, or a cloud from elsewhere
+            self.counters['odometry_rejected'] += 1
+            return TrackedScan(scan, None, None, None, odometry_ms, estimate.reason)
         if estimate is None and self.config.odometry.source != 'none':
             self.counters['no_odometry'] += 1
         pose = None if estimate is None else estimate.pose
         cov = None if estimate is None else estimate.cumulative_cov
-        odometry_ms = 1e3 * (time.perf_counter() - tick)
         with self._lock:
             self._remember(scan, pose, cov)
         self.counters['tracked'] += 1
@@ -179,6 +189,8 @@ class LoopDetector:
         scan = tracked.scan
         result = SearchResult(scan.index, scan.stamp, odometry=tracked.odometry)
         result.timings_ms.update(embed=scan.embed_ms, odometry=tracked.odometry_ms)
+        if tracked.rejected:  # not in the cache: nothing to search with
+            return result
         tock = time.perf_counter()
         with self._lock:  # rows shift when the tracker appends: read them together
             gate = self.selector.gate(self.cache, scan.index, tracked.pose, tracked.cov)

@@ -36,7 +36,8 @@ class TrackedScan:
     An embedded scan after the odometry, already in the feature cache.
 
     pose (4, 4), cov (6, 6): the odometry pose and its cumulative covariance (None without
-    odometry); odometry_ms: the odometry's wall time.
+    odometry); odometry_ms: the odometry's wall time. rejected: why the odometry did not
+    trust the scan's registration (then it is neither cached nor searched), else None.
     """
 
     scan: EmbeddedScan
@@ -44,6 +45,7 @@ class TrackedScan:
     pose: np.ndarray | None
     cov: np.ndarray | None
     odometry_ms: float
+    rejected: str | None = None
 
 
 @dataclass

@@ -31,6 +31,14 @@ class InternalOdometryConfig(BaseModel):
     max_threads: int = Field(0, ge=0, description='0: all cores')
     initial_threshold_m: float = Field(2.0, gt=0)
     min_motion_m: float = Field(0.1, ge=0)
+    max_speed_mps: float = Field(
+        60.0, gt=0, description='a registration implying more speed since the last scan is '
+        'rejected (the chain goes on from the last good pose)')
+    max_turn_rate_dps: float = Field(
+        360.0, gt=0, description='... or more turn rate, degrees per second')
+    min_inlier_fraction: float = Field(
+        0.5, ge=0, lt=1, description="... or fewer of its points within KISS-ICP's adaptive "
+        'threshold sigma of the map (real KITTI scans: 0.97-1.0; a cloud of noise: 0.18)')
     worker_process: bool = Field(
         False, description='run KISS-ICP in a child process, off the GIL of intake and search '
         '(the node does by default)')

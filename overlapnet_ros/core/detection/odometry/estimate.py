@@ -1,6 +1,9 @@
 """
 What every odometry source yields per scan, and the stub source for ``source: none``.
 
+``OdometryRejected``: a scan whose registration was not trusted (internal source); the chain
+goes on from the last good pose.
+
 ``OdometryEstimate``: the pose, the increment since the previous scan with its body-frame
 covariance, and the cumulative world-frame covariance P (``geometry.covariance``) that the
 feature cache stores and the selector gates with.
@@ -32,6 +35,14 @@ class OdometryEstimate:
     def pose_covariance_ros(self) -> np.ndarray:
         """(6, 6) pose covariance as nav_msgs/Odometry carries it (parent axes, ROS order)."""
         return lie.world_to_ros(self.cumulative_cov, self.pose)
+
+
+@dataclass
+class OdometryRejected:
+    """A registration the odometry did not trust; its state is as before the scan."""
+
+    stamp: float
+    reason: str
 
 
 class NoOdometry:

@@ -9,7 +9,7 @@ KISS-ICP's drift (~0.5 % of the distance), so every increment also gets the drif
 import numpy as np
 from overlapnet_ros.core.detection.odometry.config import OdometryConfig
 from overlapnet_ros.core.detection.odometry.drift import DriftModel
-from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate
+from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate, OdometryRejected
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import chain_increment, covariance_ros
 
@@ -51,6 +51,7 @@ class KissOdometry:
         self.last_pose = np.eye(4)
         self._last_delta = np.eye(4)
         self._cumulative = np.zeros((6, 6))
+        self._last_stamp = -np.inf
 
     def update(self, points_xyz: np.ndarray, stamp: float,
                point_times: np.ndarray | None = None) -> OdometryEstimate:
@@ -58,7 +59,9 @@ class KissOdometry:
         Register one scan: (N, 3+) points in the sensor frame (metres), stamp in seconds.
 
         point_times: (N,) per-point times in [0, 1] for deskewing (config.deskew). Returns
-        the estimate; the first scan defines the odometry origin (zero covariance).
+        the estimate; the first scan defines the odometry origin (zero covariance). A
+        registration with implausible motion for its time step or too few points near the map
+        (noise, a cloud from elsewhere) returns OdometryRejected and changes nothing.
         """
         from scipy.spatial import cKDTree
         from kiss_icp.voxelization import voxel_down_sample
@@ -78,21 +81,43 @@ class KissOdometry:
                 max_correspondance_distance=3.0 * sigma, kernel=sigma)
             map_points = self._map.point_cloud()
             tree = cKDTree(map_points, leafsize=32, balanced_tree=False, compact_nodes=False)
-            increment_cov = (self._increment_covariance(source, pose, map_points, tree, sigma)
+            moved = source @ pose[:3, :3].T + pose[:3, 3]
+            dist, index = tree.query(moved, distance_upper_bound=3.0 * sigma)
+            ok = np.isfinite(dist)
+            near = float(np.mean(dist < sigma)) if len(dist) else 0.0
+            doubt = self._doubt(lie.inverse(self.last_pose) @ pose, stamp, near, sigma)
+            if doubt:  # nothing changes: the next scan registers from the last good pose
+                return OdometryRejected(float(stamp), doubt)
+            increment_cov = (self._increment_covariance(moved, map_points, index, ok, pose,
+                                                        sigma)
                              + self._drift.covariance(lie.inverse(self.last_pose) @ pose))
         increment = lie.inverse(self.last_pose) @ pose
         self._threshold.update_model_deviation(np.linalg.inv(guess) @ pose)
         self._map.update(frame_down, pose)
-        self._last_delta, self.last_pose = increment, pose
+        self._last_delta, self.last_pose, self._last_stamp = increment, pose, float(stamp)
         self._cumulative = chain_increment(self._cumulative, pose, increment_cov)
         return OdometryEstimate(float(stamp), pose, increment, increment_cov,
                                 self._cumulative.copy())
 
-    def _increment_covariance(self, source, pose, map_points, tree, sigma):
+    def _doubt(self, increment, stamp, inlier_fraction, sigma_m) -> str | None:
+        """Why a registration is not to be trusted (implausible motion, few inliers), or None."""
+        c = self.config.internal
+        dt = max(float(stamp) - self._last_stamp, 0.05)  # at most 20 Hz worth of motion
+        speed = float(np.linalg.norm(increment[:3, 3])) / dt
+        cos = np.clip((np.trace(increment[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        turn = np.degrees(np.arccos(cos)) / dt
+        if speed > c.max_speed_mps:
+            return f'{speed:.0f} m/s since the last scan (max_speed_mps {c.max_speed_mps:g})'
+        if turn > c.max_turn_rate_dps:
+            return f'{turn:.0f} deg/s since the last scan (max_turn_rate_dps ' \
+                   f'{c.max_turn_rate_dps:g})'
+        if inlier_fraction < c.min_inlier_fraction:
+            return f'{100 * inlier_fraction:.0f} % of its points within {sigma_m:.2f} m of the ' \
+                   f'map (min_inlier_fraction {c.min_inlier_fraction:g})'
+        return None
+
+    def _increment_covariance(self, moved, map_points, index, ok, pose, sigma):
         """Eq. 13 of the final correspondences, scaled, in frame i (zero if too few)."""
-        moved = source @ pose[:3, :3].T + pose[:3, 3]
-        dist, index = tree.query(moved, distance_upper_bound=3.0 * sigma)
-        ok = np.isfinite(dist)
         if ok.sum() < 10:  # too few matches to estimate anything: the drift model alone
             return np.zeros((6, 6))
         cov = covariance_ros(moved[ok], map_points[index[ok]], pose, kernel=sigma)
