@@ -25,8 +25,9 @@ pose_graph:
     robust_kernel_width: 1.345
     stamp_tolerance_s: 0.05                # loop stamp to odometry node matching
     max_pending_loops: 1000                # loops waiting for their odometry
-    # Outlier rejection beyond the kernel: chi-square gate + residual test (6 dof quantile)
+    # Outlier rejection beyond the kernel: chi-square gate, then PCM or the residual test
     outlier_rejection: true
+    loop_consistency: pcm                  # pcm: largest consistent loop set; none: residual test
     outlier_quantile: 0.999
     # What the odometry message's pose covariance is:
     #   accumulated  the pose covariance since the start, growing message by message (this

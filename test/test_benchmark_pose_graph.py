@@ -16,14 +16,16 @@ from test_pose_graph import drifted, DT, ODOMETRY_COV, record, square_route, tru
 
 
 @pytest.mark.benchmark
-@pytest.mark.parametrize('kernel', ['huber', 'cauchy'])
-def test_benchmark_pose_graph_5000_nodes_100_loops(kernel):
+@pytest.mark.parametrize('kernel, consistency', [('huber', 'pcm'), ('cauchy', 'pcm'),
+                                                 ('huber', 'none')])
+def test_benchmark_pose_graph_5000_nodes_100_loops(kernel, consistency):
     rng = np.random.default_rng(0)
     gt, per_lap = square_route(side=250, laps=5)
     odometry = drifted(gt, rng, yaw_bias=5e-5, sigma_r=0.001)
     loops = {query: (query, match, rel) for query, match, rel in
              true_loops(gt, per_lap, rng, every=40)}
-    graph = PoseGraph(PoseGraphConfig(odometry_covariance='increment', robust_kernel=kernel))
+    graph = PoseGraph(PoseGraphConfig(odometry_covariance='increment', robust_kernel=kernel,
+                                      loop_consistency=consistency))
     step_ms, loop_steps = np.zeros(len(gt)), []
     for k, pose in enumerate(odometry):
         start = time.perf_counter()
@@ -41,7 +43,7 @@ def test_benchmark_pose_graph_5000_nodes_100_loops(kernel):
     start = time.perf_counter()
     graph.latest_covariance()
     cov_ms = 1e3 * (time.perf_counter() - start)
-    print(f'\npose graph ({kernel}), {len(gt)} nodes, {len(loop_steps)} loops '
+    print(f'\npose graph ({kernel}, {consistency}), {len(gt)} nodes, {len(loop_steps)} loops '
           f'({graph.stats.loops_added} added, {graph.stats.loops_rejected} rejected):')
     print(f'  all steps        mean {step_ms.mean():6.2f} ms, median {np.median(step_ms):.2f}, '
           f'p99 {np.percentile(step_ms, 99):.2f}, max {step_ms.max():.1f}')

@@ -138,13 +138,16 @@ def test_wrong_loops_are_rejected_and_do_not_wreck_the_map(scenario, kernel, wid
     check_counters(graph)
 
 
-def test_residual_test_removes_a_wrong_loop_that_passed_the_gate():
+@pytest.mark.parametrize('consistency', ['none', 'pcm'])
+def test_a_wrong_loop_that_passed_the_gate_is_taken_out_again(consistency):
     # A loose odometry covariance lets a 1.5 m-wrong first loop through the gate; the
-    # true loops after it make its residual stand out and it is taken out again.
+    # true loops after it make it stand out: by its residual (chi-square tests alone), or as
+    # the odd one out of the largest consistent set (PCM; the first true loop, rejected
+    # while the two were tied one to one, comes back).
     rng = np.random.default_rng(4)
     gt, per_lap = square_route(side=10, laps=2)
     odometry = drifted(gt, rng, yaw_bias=0.0, sigma_r=0.002)
-    graph = PoseGraph(PoseGraphConfig(odometry_covariance='fixed',
+    graph = PoseGraph(PoseGraphConfig(odometry_covariance='fixed', loop_consistency=consistency,
                                       odometry_sigmas=(0.1, 0.1, 0.1, 0.02, 0.02, 0.02)))
     for k, pose in enumerate(odometry):
         graph.add_odometry(k * DT, pose, None)
@@ -152,10 +155,16 @@ def test_residual_test_removes_a_wrong_loop_that_passed_the_gate():
     assert graph.add_loop(record(per_lap, 0, wrong)) == 'added'
     statuses = [graph.add_loop(record(per_lap + j, j, lie.inverse(gt[j]) @ gt[per_lap + j]))
                 for j in range(1, 10)]
-    assert [r.reason for r in graph.rejected] == ['residual']
+    assert [r.reason for r in graph.rejected] == [
+        'residual' if consistency == 'none' else 'consistency']
     assert graph.rejected[0].record.t_match == 0.0
-    assert graph.rejected[0].chi2 > graph.chi2_threshold
-    assert statuses.count('added') == 9 and graph.stats.loops_added == 9
+    assert graph.stats.loops_added == 9
+    assert sorted(r.t_match for r in graph.active_loops()) == [j * DT for j in range(1, 10)]
+    if consistency == 'none':
+        assert graph.rejected[0].chi2 > graph.chi2_threshold
+        assert statuses.count('added') == 9
+    else:
+        assert statuses.count('added') == 8 and graph.stats.loops_readmitted == 1
     check_counters(graph)
 
 
@@ -181,7 +190,7 @@ def test_loops_wait_for_their_odometry_and_unknown_stamps_are_dropped():
         'odometry_nodes': 5, 'loops_received': 6, 'loops_added': 3, 'loops_rejected': 0,
         'loops_dropped_unknown_stamp': 2, 'loops_invalid': 1, 'loops_pending': 0,
         'odometry_drift_steps': 1,  # the jump back from x = 2 m is no accumulated covariance
-        'solver_failures': 0}
+        'solver_failures': 0, 'loops_readmitted': 0}
     placed = sorted((r.t_query, r.t_match) for r in graph.active_loops())
     np.testing.assert_allclose(placed, [(0.29, 0.01), (0.3, 0.0), (0.31, 0.0)])
     np.testing.assert_allclose(graph.stamps, [0.0, 0.1, 0.2, 0.3, 0.4])

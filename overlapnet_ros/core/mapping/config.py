@@ -1,5 +1,6 @@
-"""``PoseGraphConfig``: the pose graph's settings (robust kernel, noise, outlier tests, iSAM2)."""
+"""``PoseGraphConfig``: the pose graph's settings (kernel, noise, loop tests, iSAM2); counters."""
 
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
@@ -35,6 +36,10 @@ class PoseGraphConfig(BaseModel):
         1e-4, gt=0, description='floor on step and loop covariance eigenvalues and on the '
         'drift model (sigma, m or rad)')
     outlier_rejection: bool = Field(True, description='chi-square gate and residual test')
+    loop_consistency: Literal['pcm', 'none'] = Field(
+        'pcm', description='pcm: keep only the largest set of mutually consistent loops '
+        '(pairwise consistency maximisation), which also catches groups of wrong loops that '
+        'agree with each other; none: the chi-square tests alone')
     outlier_quantile: float = Field(
         0.999, gt=0, lt=1, description='chi-square (6 dof) quantile for both loop tests')
     relinearize_threshold: float = Field(
@@ -48,3 +53,28 @@ class PoseGraphConfig(BaseModel):
         if not all(np.isfinite(s) and s > 0 for s in sigmas):
             raise ValueError(f'sigmas must be positive and finite, got {list(sigmas)}')
         return sigmas
+
+
+@dataclass
+class PoseGraphStats:
+    """
+    Counters. received = added + rejected + dropped_unknown_stamp + invalid + pending.
+
+    odometry_drift_steps: odometry factors that took the drift model; solver_failures: iSAM2
+    updates that could not be solved (the graph stayed as it was).
+    """
+
+    odometry_nodes: int = 0
+    odometry_drift_steps: int = 0
+    solver_failures: int = 0
+    loops_received: int = 0
+    loops_added: int = 0
+    loops_rejected: int = 0
+    loops_dropped_unknown_stamp: int = 0
+    loops_invalid: int = 0
+    loops_pending: int = 0
+    loops_readmitted: int = 0  # rejected by consistency, then part of the largest clique
+
+    def as_dict(self) -> dict:
+        """Return the counters by name."""
+        return asdict(self)

@@ -34,6 +34,11 @@ class OdometryNodes:
         """(N,) node stamps, seconds (a view)."""
         return self._stamps[:self._count]
 
+    @property
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) odometry poses of all nodes (a view)."""
+        return self._odom[:self._count]
+
     def odometry(self, k: int) -> np.ndarray:
         """(4, 4) odometry pose of node k."""
         return self._odom[k]

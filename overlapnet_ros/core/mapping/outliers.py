@@ -22,13 +22,15 @@ DOF = 6
 @dataclass
 class Rejection:
     """
-    A loop kept out: by the gate before entering, its residual after, or a failed solve.
+    A loop kept out: by the gate, its residual, a failed solve, or by consistency.
 
-    A loop that iSAM2 could not take in ('solver') has chi2 NaN.
+    'consistency': outside the largest set of mutually consistent loops (consistency.py).
+
+    'solver' and 'consistency' have chi2 NaN.
     """
 
     record: LoopClosure
-    reason: Literal['gate', 'residual', 'solver']
+    reason: Literal['gate', 'residual', 'solver', 'consistency']
     chi2: float  # the test statistic (6 dof) that exceeded the threshold
 
 

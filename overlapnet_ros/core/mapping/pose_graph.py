@@ -5,11 +5,13 @@ Node k is the k-th odometry pose (nodes.py): a prior on node 0, a ``BetweenFacto
 (k-1, k) per message, its noise from the message covariance or, where that is unusable, the
 drift model (odometry_noise.py). A loop record, once both stamps are matched to nodes,
 becomes a robust (Huber or Cauchy) ``BetweenFactorPose3`` (match, query; loop_factors.py).
-Wrong loops are screened twice beyond the kernel (outliers.py): a chi-square gate on the
-innovation against loop noise + odometry-chain covariance before the loop enters, and a
-chi-square test of every loop's residual after the update (the worst offender is removed
-while one fails). iSAM2 runs behind guarded_isam.py: an update it cannot solve leaves graph
-and estimate as they were; the loop is left out, an odometry step is retried with the drift
+Wrong loops are screened beyond the kernel: first a chi-square gate on the innovation
+against loop noise + odometry-chain covariance before the loop enters (outliers.py); then,
+by default, the graph holds only the largest set of mutually consistent loops (PCM,
+consistency.py), or, with ``loop_consistency: none``, a chi-square test of every loop's
+residual after the update removes the worst offender while one fails (loop_upkeep.py).
+iSAM2 runs behind guarded_isam.py: an update it cannot solve leaves graph and estimate as
+they were; the loop is left out, an odometry step is retried with the drift
 model. What the user should know is in ``notices``.
 
 Covariances arrive in ROS order (x, y, z, roll, pitch, yaw), expressed in the pose's parent
@@ -18,50 +20,26 @@ GTSAM's Pose3 tangent is (rotation, translation) in the pose's own frame, so bot
 and the frame are converted (gtsam_tangent.py, over core/geometry/lie.py).
 """
 
-from dataclasses import asdict, dataclass
 from typing import Optional
 
 import gtsam
 import numpy as np
 from overlapnet_ros.core.detection.loop_record import check_pose, LoopClosure
 from overlapnet_ros.core.geometry import lie
-from overlapnet_ros.core.mapping.config import PoseGraphConfig
+from overlapnet_ros.core.mapping.config import PoseGraphConfig, PoseGraphStats
+from overlapnet_ros.core.mapping.consistency import PairwiseConsistency
 from overlapnet_ros.core.mapping.gtsam_tangent import (ros_to_tangent_covariance,
                                                        tangent_to_ros_covariance)
 from overlapnet_ros.core.mapping.guarded_isam import GuardedISAM2, SolverError
 from overlapnet_ros.core.mapping.loop_factors import LoopFactor
+from overlapnet_ros.core.mapping.loop_upkeep import LoopUpkeep
 from overlapnet_ros.core.mapping.nodes import OdometryNodes
 from overlapnet_ros.core.mapping.odometry_noise import (drift_covariance, message_covariance,
                                                         OdometryNoise)
-from overlapnet_ros.core.mapping.outliers import (chi2_threshold, gate_chi2, Rejection,
-                                                  residual_chi2)
+from overlapnet_ros.core.mapping.outliers import chi2_threshold, gate_chi2, Rejection
 
 
-@dataclass
-class PoseGraphStats:
-    """
-    Counters. received = added + rejected + dropped_unknown_stamp + invalid + pending.
-
-    odometry_drift_steps: odometry factors that took the drift model; solver_failures: iSAM2
-    updates that could not be solved (the graph stayed as it was).
-    """
-
-    odometry_nodes: int = 0
-    odometry_drift_steps: int = 0
-    solver_failures: int = 0
-    loops_received: int = 0
-    loops_added: int = 0
-    loops_rejected: int = 0
-    loops_dropped_unknown_stamp: int = 0
-    loops_invalid: int = 0
-    loops_pending: int = 0
-
-    def as_dict(self) -> dict:
-        """Return the counters by name."""
-        return asdict(self)
-
-
-class PoseGraph:
+class PoseGraph(LoopUpkeep):
     """iSAM2 pose graph; feed ``add_odometry`` and ``add_loop``, read ``poses()``."""
 
     def __init__(self, config: Optional[PoseGraphConfig] = None):
@@ -77,6 +55,9 @@ class PoseGraph:
         self._loops: dict[int, LoopFactor] = {}  # active loop factors by iSAM2 factor index
         self._to_robust: list[int] = []  # Gaussian loop factors to swap on the next update
         self._pending: list[LoopClosure] = []
+        self._pcm = (PairwiseConsistency(self.chi2_threshold) if self.config.outlier_rejection
+                     and self.config.loop_consistency == 'pcm' else None)
+        self._vertices: dict[int, LoopFactor] = {}  # PCM vertices by key
         self._poses_cache = None
         self.stats = PoseGraphStats()
         self.rejected: list[Rejection] = []
@@ -224,21 +205,14 @@ class PoseGraph:
             score = self._gate_chi2(loop)
             if score > self.chi2_threshold:
                 return self._reject(Rejection(record, 'gate', score))
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(loop.gaussian())  # robust from the next update on (loop_factors.py)
-        try:
-            index = self._update(graph)
-        except SolverError as error:
-            self._failed(f'the loop {record.t_query:.3f} s -> {record.t_match:.3f} s', error,
-                         'left out')
-            return self._reject(Rejection(record, 'solver', float('nan')))
-        self._loops[index] = loop
-        self._to_robust.append(index)
-        self.stats.loops_added += 1
-        if self.config.outlier_rejection:
+        if self._pcm is not None:
+            self._consistent_set(loop)
+        elif not self._add_loops([loop]):
+            return 'rejected'
+        if self.config.outlier_rejection and self._pcm is None:  # PCM: the clique decides
             self._prune()
         # Identity, not index: a swap to the robust factor during pruning renumbers it.
-        return 'added' if any(active is loop for active in self._loops.values()) else 'rejected'
+        return 'added' if self._is_active(loop) else 'rejected'
 
     def _update(self, graph=None, values=None, remove=()):
         """
@@ -272,30 +246,6 @@ class PoseGraph:
         """Chi-square of the innovation against loop noise + odometry-chain covariance."""
         _, _, err = self._innovation(loop)
         return gate_chi2(err, self._nodes.chain_covariance(loop.match, loop.query), loop.cov)
-
-    def _prune(self):
-        """Remove the loop with the worst residual chi-square while it exceeds the threshold."""
-        relinearised = False
-        while self._loops:
-            scores = {index: residual_chi2(self._innovation(loop)[2], loop.information)
-                      for index, loop in self._loops.items()}
-            worst = max(scores, key=scores.get)
-            if scores[worst] <= self.chi2_threshold:
-                return
-            try:
-                if not relinearised:
-                    # One linear step from a drifted estimate is not the optimum: iterate
-                    # once before taking a large residual as evidence against a loop.
-                    self._update()
-                    relinearised = True
-                    continue
-                relinearised = False
-                self._update(remove=[worst])
-            except SolverError as error:
-                self._failed('the residual test', error, 'loops kept as they are')
-                return
-            self.stats.loops_added -= 1
-            self._reject(Rejection(self._loops.pop(worst).record, 'residual', scores[worst]))
 
     def _failed(self, what, error, outcome):
         """Count a failed iSAM2 update; tell the 1st, 10th, 100th, ... in ``notices``."""

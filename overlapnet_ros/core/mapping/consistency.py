@@ -1,0 +1,127 @@
+"""
+Pairwise consistency maximisation (PCM, Mangelson et al., ICRA 2018) over the loops.
+
+Two loops a (match m_a -> query q_a, measured Z_a) and b are consistent when the cycle they
+close with the odometry, ``E = Z_a^-1 O(m_a -> m_b) Z_b O(q_b -> q_a)``, is the identity
+within its covariance: both loop noises plus the two odometry-chain covariances, each
+moved to the cycle's end by the adjoint of what follows it (right perturbations, GTSAM
+tangent order). The loops kept are the largest set of mutually consistent ones, a maximum
+clique of the consistency graph, found with a greedy heuristic. Per-loop chi-square tests
+cannot see a group of wrong loops that agree with each other; the clique can, once the true
+loops outnumber them.
+"""
+
+import numpy as np
+from overlapnet_ros.core.geometry import lie
+from overlapnet_ros.core.mapping.gtsam_tangent import adjoint
+
+# How many of the best-connected loops seed the greedy clique search.
+SEEDS = 8
+
+
+def _log_tangent(pose: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) -> (..., 6) logarithm in GTSAM tangent order (rotation first)."""
+    twist = lie.log(pose)
+    return np.concatenate([twist[..., 3:], twist[..., :3]], axis=-1)
+
+
+class PairwiseConsistency:
+    """The loops seen so far (vertices) and which pairs of them agree (edges)."""
+
+    def __init__(self, threshold: float):
+        self.threshold = threshold  # chi-square (6 dof) of a consistent cycle
+        self.keys: list = []  # the caller's key per vertex
+        self._match = np.zeros(0, int)
+        self._query = np.zeros(0, int)
+        self._measured = np.zeros((0, 4, 4))
+        self._cov = np.zeros((0, 6, 6))  # tangent covariance of each measured pose
+        self._edges = np.zeros((0, 0), bool)
+        self._alive = np.zeros(0, bool)
+
+    def __len__(self) -> int:
+        """Return the number of live vertices."""
+        return int(self._alive.sum())
+
+    def add(self, key, match: int, query: int, measured: np.ndarray, cov: np.ndarray,
+            nodes) -> int:
+        """
+        Add a loop; returns how many live loops it agrees with.
+
+        nodes: the pose graph's OdometryNodes (odometry poses and chain covariances).
+        """
+        agree = self._consistent(match, query, measured, cov, nodes) & self._alive
+        n = len(self.keys)
+        edges = np.zeros((n + 1, n + 1), bool)
+        edges[:n, :n], edges[n, :n], edges[:n, n] = self._edges, agree, agree
+        self._edges = edges
+        self.keys.append(key)
+        self._match = np.append(self._match, match)
+        self._query = np.append(self._query, query)
+        self._measured = np.concatenate([self._measured, measured[None]])
+        self._cov = np.concatenate([self._cov, cov[None]])
+        self._alive = np.append(self._alive, True)
+        return int(agree.sum())
+
+    def discard(self, key):
+        """Take a loop out for good (e.g. its residual failed in the graph)."""
+        self._alive[self.keys.index(key)] = False
+
+    def max_clique(self, keep=()) -> set:
+        """
+        Keys of a largest set of mutually consistent live loops.
+
+        keep: keys of a clique in use; it is extended and kept unless a strictly larger
+        clique is found, so that equal alternatives do not make the graph flip.
+        """
+        alive = np.flatnonzero(self._alive)
+        if not len(alive):
+            return set()
+        edges = self._edges[np.ix_(alive, alive)]
+        index = {self.keys[v]: i for i, v in enumerate(alive)}
+        kept = [index[k] for k in keep if k in index]
+        best = self._grow(edges, kept)
+        degree = edges.sum(1)
+        for seed in np.argsort(-degree, kind='stable')[:SEEDS]:
+            if degree[seed] + 1 <= len(best):
+                break
+            clique = self._grow(edges, [int(seed)])
+            if len(clique) > len(best):
+                best = clique
+        return {self.keys[alive[i]] for i in best}
+
+    @staticmethod
+    def _grow(edges: np.ndarray, clique: list) -> list:
+        """Extend a clique greedily by the candidate with the most candidate neighbours."""
+        candidates = np.ones(len(edges), bool)
+        for v in clique:
+            candidates &= edges[v]
+        clique = list(clique)
+        while candidates.any():
+            inner = edges[np.ix_(candidates, candidates)].sum(1)
+            v = int(np.flatnonzero(candidates)[np.argmax(inner)])
+            clique.append(v)
+            candidates &= edges[v]
+        return clique
+
+    def _consistent(self, match, query, measured, cov, nodes) -> np.ndarray:
+        """(n,) whether the new loop closes a consistent cycle with each vertex."""
+        if not len(self.keys):
+            return np.zeros(0, bool)
+        odom = nodes.poses
+        z_a, z_b = self._measured, measured
+        o_m = lie.inverse(odom[self._match]) @ odom[match]  # O(m_a -> m_b)
+        o_q = lie.inverse(odom[query]) @ odom[self._query]  # O(q_b -> q_a)
+        cov_m = np.stack([nodes.chain_covariance(a, match) for a in self._match])
+        cov_q = np.stack([nodes.chain_covariance(query, a) for a in self._query])
+        # E = X1 X2 X3 X4 with X1 = Z_a^-1, X2 = O(m_a -> m_b), X3 = Z_b, X4 = O(q_b -> q_a)
+        after3 = z_b @ o_q
+        after2 = o_m @ after3
+        cycle = lie.inverse(z_a) @ after2
+        cov_x1 = lie.transport(self._cov, adjoint(z_a))  # the inverse of Z_a, body frame
+        total = (lie.transport(cov_x1, adjoint(lie.inverse(after2)))
+                 + lie.transport(cov_m, adjoint(lie.inverse(after3)))
+                 + lie.transport(cov, adjoint(lie.inverse(o_q)))
+                 + cov_q)
+        error = _log_tangent(cycle)
+        chi2 = np.einsum('ni,ni->n', error, np.linalg.solve(total, error[..., None])[..., 0])
+        return chi2 <= self.threshold
