@@ -23,6 +23,7 @@ detector:
     drop_policy: drop_oldest             # drop_oldest | drop_newest (counted on /diagnostics)
     odometry_wait_s: 0.5                 # topic source: wait this long for odometry at a scan
     min_points: 100                      # clouds with fewer valid points are skipped
+    max_points: 2000000                  # clouds claiming more are skipped before decoding
     diagnostics_period_s: 1.0
     # Model and compute
     weights: ''                          # '': overlapnet_ros/models/default.pt
@@ -33,7 +34,7 @@ detector:
     persistence_dir: ''                  # atomic checkpoints of the cache here; '': off
     checkpoint_every_scans: 200          # ... after this many searched scans (0: at exit only)
     checkpoint_every_s: 60.0             # ... or this many seconds with new scans (0: off)
-    max_stamp_jump_s: 30.0               # a later stamp waits for 3 in a row (clock glitch)
+    max_stamp_jump_s: 600.0              # a later stamp waits for 3 in a row (clock glitch)
     # Candidate selection (paper Sec. III-D, IV)
     odometry_source: internal            # internal (KISS-ICP) | topic | none
     exclude_recent: 100                  # scans before the query that are never candidates
@@ -66,6 +67,7 @@ detector:
         max_speed_mps: 60.0              # a registration implying more is rejected ...
         max_turn_rate_dps: 360.0         # ... or more turn rate ...
         min_inlier_fraction: 0.5         # ... or fewer points within sigma of the map
+        reset_after: 10                  # rejections in a row that start a new map
         worker_process: true             # KISS-ICP in a child process (frees the GIL)
       topic:                             # odometry_source: topic
         stamp_tolerance_s: 0.05

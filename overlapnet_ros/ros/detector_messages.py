@@ -161,3 +161,19 @@ def detector_diagnostics(name: str, stamp, values: dict, refused: tuple) -> Diag
         f'{name}: loop closure', name, values, '; '.join(problems) or 'ok',
         DiagnosticStatus.WARN if problems else DiagnosticStatus.OK)]
     return msg
+
+
+def header_problem(msg, stream_frame: str | None, max_points: int):
+    """
+    Return (kind, reason) for a cloud to skip unread, else None.
+
+    stream_frame: the frame_id of the accepted clouds so far (None before the first).
+    """
+    frame = msg.header.frame_id
+    if stream_frame is not None and frame != stream_frame:
+        return 'wrong_frame', (f"frame_id '{frame}', not the stream's '{stream_frame}': "
+                               "another sensor's cloud")
+    if msg.width * msg.height > max_points:
+        return 'too_many_points', (f'{msg.width} x {msg.height} points claimed, more than '
+                                   f'max_points {max_points}')
+    return None

@@ -21,14 +21,14 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.detection.admission import ScanRefused
 from overlapnet_ros.core.detection.detector import LoopDetector
 from overlapnet_ros.core.detection.scans import EmbeddedScan, TrackedScan
 # The node's search thread; test_benchmark_detector imports it from here by this name.
 from overlapnet_ros.core.detection.worker import QueueWorker
 from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
 from overlapnet_ros.core.network.checkpoint import default_weights_path
-from overlapnet_ros.ros.detector_messages import (cloud_qos, detector_diagnostics, LatencyWindow,
+from overlapnet_ros.ros.detector_messages import (cloud_qos, detector_diagnostics,
+                                                  header_problem, LatencyWindow,
                                                   lio_sam_message, loop_marker,
                                                   odometry_message, StampGaps)
 from overlapnet_ros.ros.detector_parameters import PARAMETERS
@@ -44,8 +44,8 @@ from visualization_msgs.msg import MarkerArray
 import yaml
 
 # Clouds skipped at intake, by kind (each a /diagnostics counter scans_<kind>).
-REFUSED = ('malformed', 'too_few_points', 'intake_errors', 'bad_stamp', 'stale_stamp',
-           'stamp_jump')
+REFUSED = ('malformed', 'too_few_points', 'too_many_points', 'intake_errors', 'bad_stamp',
+           'stale_stamp', 'stamp_jump', 'wrong_frame')
 
 
 @dataclass
@@ -78,7 +78,7 @@ class DetectorNode(Node):
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
                         ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify')}
-        self.frame_id = s.frame_id
+        self.frame_id, self.cloud_frame = s.frame_id, None
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.loop_pub = self.create_publisher(Float64MultiArray, s.loop_topic, reliable)
         self.marker_pub = self.create_publisher(MarkerArray, s.markers_topic, 10)
@@ -93,8 +93,7 @@ class DetectorNode(Node):
             self.create_subscription(Odometry, s.odometry_topic, self._on_odometry, reliable)
             # Wait for odometry at the scan's stamp, once the stream has started at all.
             ready = self._odometry_covers
-        # Two threads: the odometry takes every scan in order (and caches it); the search
-        # may shed load. Intake (this node's callback) only embeds.
+        # Two threads: odometry + cache on every scan in order; the search may shed load.
         self.worker = QueueWorker(self._search, s.queue_size, s.drop_policy,
                                   on_error=self._on_search_error, name='loop_search')
         self.tracker = QueueWorker(self._track, s.odometry_queue_size, 'drop_newest', ready,
@@ -113,7 +112,10 @@ class DetectorNode(Node):
         """Intake: decode, embed, queue. Never raises: a bad cloud is counted and skipped."""
         start = time.perf_counter()
         self.counts['received'] += 1
-        self.gaps.add(stamp_to_seconds(msg.header.stamp))
+        problem = header_problem(msg, self.cloud_frame, self.settings.max_points)
+        if problem:  # another sensor's cloud, or an absurd size: not even decoded
+            self._skip(*problem)
+            return
         try:
             cloud = decode_pointcloud2(msg)
             if len(cloud.points) < self.settings.min_points:
@@ -122,17 +124,16 @@ class DetectorNode(Node):
                 return
             scan = self.detector.embed(cloud.points, stamp_to_seconds(msg.header.stamp),
                                        self._point_times(cloud.times))
-        except ScanRefused as error:  # stamp out of order or far ahead
-            self._skip(error.kind, str(error))
-            return
-        except ValueError as error:
-            self._skip('malformed', str(error))
+        except ValueError as error:  # ScanRefused: a stamp out of order or far ahead
+            self._skip(getattr(error, 'kind', 'malformed'), str(error))
             return
         except Exception as error:  # never die on one message
             self._skip('intake_errors', f'{type(error).__name__}: {error}')
             return
         intake_ms = 1e3 * (time.perf_counter() - start)
         self.latency['intake'].add(intake_ms)
+        self.cloud_frame = msg.header.frame_id  # the first accepted cloud's sets the stream's
+        self.gaps.add(scan.stamp)  # accepted stamps only: a far-future one says nothing
         if not self.tracker.submit(Intake(scan, msg.header.frame_id, start, intake_ms)):
             dropped = self.tracker.dropped
             if dropped <= 10 or dropped % 100 == 0:
@@ -171,10 +172,10 @@ class DetectorNode(Node):
     def _point_times(self, times):
         """Per-point times scaled to [0, 1] when the odometry deskews, else None."""
         odometry = self.detector.config.odometry
-        if times is None or odometry.source != 'internal' or not odometry.internal.deskew:
+        span = float(np.ptp(times)) if times is not None and len(times) else 0.0
+        if span <= 0 or odometry.source != 'internal' or not odometry.internal.deskew:
             return None
-        span = float(times.max() - times.min()) if len(times) else 0.0
-        return (times - times.min()) / span if span > 0 else None
+        return (times - times.min()) / span
 
     def _skip(self, kind: str, reason: str):
         self.counts[kind] += 1

@@ -92,6 +92,8 @@ class NodeConfig(BaseModel):
     odometry_wait_s: float = Field(0.5, ge=0, description='topic source: how long a scan '
                                    'waits for odometry at its stamp before it is tracked')
     min_points: int = Field(100, ge=1, description='clouds with fewer points are skipped')
+    max_points: int = Field(2_000_000, ge=1, description='clouds claiming more points '
+                            '(width x height) are skipped before decoding')
     diagnostics_period_s: float = Field(1.0, gt=0, description='seconds between diagnostics')
 
 

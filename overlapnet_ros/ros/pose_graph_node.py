@@ -68,6 +68,19 @@ class NodeConfig(BaseModel):
     diagnostics_period_s: float = Field(1.0, gt=0, description='seconds between diagnostics')
 
 
+# What a bad message's error says -> the kind it is counted as (bad_<topic>_<kind>).
+BAD_KINDS = (('covariance', ('covariance',)), ('stamp', ('stamp',)),
+             ('not_finite', ('finite', 'nan')),
+             ('rotation', ('quaternion', 'rotation', 'orthonormal')),
+             ('size', ('values', 'size', 'layout', 'label')))
+
+
+def bad_kind(error: Exception) -> str:
+    """Return the kind of a bad message from its error ('other' when none fits)."""
+    text = str(error).lower()
+    return next((kind for kind, words in BAD_KINDS if any(w in text for w in words)), 'other')
+
+
 # Flat: every setting of both models is a parameter of its own name.
 PARAMETERS = ParameterSchema((NodeConfig, PoseGraphConfig))
 
@@ -80,6 +93,7 @@ class PoseGraphNode(Node):
         self.settings, graph_config = PARAMETERS.declare(self)  # validated, all at once
         self.graph = PoseGraph(graph_config)
         self.bad_messages = {'odometry': 0, 'loop': 0}
+        self.bad_kinds: dict[str, int] = {}  # e.g. 'odometry_stamp', 'loop_size': counts
         self._logged_rejections = self._logged_notices = 0
         self._odom_frame = self.settings.odom_frame or 'odom'
         self._last_update_ms = 0.0
@@ -137,10 +151,14 @@ class PoseGraphNode(Node):
             self._log_rejections()
             self._log_notices()
 
-    def _bad(self, kind: str, error: Exception):
-        self.bad_messages[kind] += 1
-        self.get_logger().warning(f'skipped bad {kind} message #{self.bad_messages[kind]}: '
-                                  f'{type(error).__name__}: {error}')
+    def _bad(self, topic: str, error: Exception):
+        self.bad_messages[topic] += 1
+        kind = f'{topic}_{bad_kind(error)}'
+        self.bad_kinds[kind] = self.bad_kinds.get(kind, 0) + 1
+        n = self.bad_messages[topic]
+        if n <= 20 or n % 100 == 0:  # every one at first, then a sample
+            self.get_logger().warning(f'skipped bad {topic} message #{n} ({kind}): '
+                                      f'{type(error).__name__}: {error}')
 
     def _after_update(self, start: float):
         self._last_update_ms = 1e3 * (time.perf_counter() - start)
@@ -192,6 +210,7 @@ class PoseGraphNode(Node):
         values = {**self.graph.stats.as_dict(),
                   'bad_odometry_messages': self.bad_messages['odometry'],
                   'bad_loop_messages': self.bad_messages['loop'],
+                  **{f'bad_{kind}': n for kind, n in sorted(self.bad_kinds.items())},
                   'last_update_ms': f'{self._last_update_ms:.2f}'}
         bad, stats = sum(self.bad_messages.values()), self.graph.stats
         drift = (stats.odometry_drift_steps

@@ -23,7 +23,7 @@ class ScanRefused(ValueError):
 class StampGuard:
     """Accept increasing stamps; a jump beyond ``max_jump_s`` only once ``confirm`` agree."""
 
-    def __init__(self, max_jump_s: float = 30.0, confirm: int = 3):
+    def __init__(self, max_jump_s: float = 600.0, confirm: int = 3):
         self.max_jump_s, self.confirm = max_jump_s, confirm
         self.last = -math.inf  # the last accepted stamp
         self._ahead: list[float] = []  # stamps of a jump waiting for confirmation

@@ -71,7 +71,7 @@ class DetectorConfig(BaseModel):
     checkpoint_every_s: float = Field(
         60.0, ge=0, description='... or after this many seconds with new scans (0: never)')
     max_stamp_jump_s: float = Field(
-        30.0, gt=0, description='a scan stamped further after the last accepted one is '
+        600.0, gt=0, description='a scan stamped further after the last accepted one is '
         'refused until 3 in a row agree on the new time line (clock glitch vs restart)')
     projection: ProjectionConfig = ProjectionConfig()
     odometry: OdometryConfig = OdometryConfig()
