@@ -67,6 +67,24 @@ def test_odometry_rejects_implausible_motion(kitti_dir):
     assert 0.5 < np.linalg.norm(out.pose[:3, 3]) < 1.0
 
 
+def test_ten_rejections_in_a_row_start_a_new_map(kitti_root):
+    def scan(seq, i):
+        return np.fromfile(kitti_root / seq / 'velodyne' / f'{i:06d}.bin',
+                           np.float32).reshape(-1, 4)[:, :3]
+    odometry = KissOdometry(OdometryConfig())
+    for i in range(5):
+        last = odometry.update(scan('00', i), 0.1 * i)
+    # kidnapped: the scans of other drives, one after the other
+    foreign = [(seq, i) for seq in ('01', '02', '05') for i in (0, 5, 9)] + [('08', 0)]
+    outs = [odometry.update(scan(*s), 0.5 + 0.1 * k) for k, s in enumerate(foreign)]
+    assert all(isinstance(o, OdometryRejected) for o in outs[:9])
+    reset = outs[9]  # the 10th: a new map where the last good pose was
+    assert isinstance(reset, OdometryEstimate) and odometry.resets == 1
+    np.testing.assert_allclose(reset.pose, last.pose)
+    assert np.sqrt(reset.increment_cov[0, 0]) == 5.0
+    assert isinstance(odometry.update(scan('08', 5), 1.5), OdometryEstimate)
+
+
 @pytest.fixture
 def kitti_root(kitti_dir):
     return kitti_dir.parent

@@ -39,6 +39,10 @@ class InternalOdometryConfig(BaseModel):
     min_inlier_fraction: float = Field(
         0.5, ge=0, lt=1, description="... or fewer of its points within KISS-ICP's adaptive "
         'threshold sigma of the map (real KITTI scans: 0.97-1.0; a cloud of noise: 0.18)')
+    reset_after: int = Field(
+        10, ge=1, description='this many rejected scans in a row (1 s at 10 Hz: kidnapped, '
+        'or a bag started over) start a new map at the last good pose, with a large step '
+        'covariance')
     worker_process: bool = Field(
         False, description='run KISS-ICP in a child process, off the GIL of intake and search '
         '(the node does by default)')

@@ -14,6 +14,10 @@ from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import chain_increment, covariance_ros
 
 
+# Step sigmas (x y z m, roll pitch yaw rad) of a reset: where the new map starts is unknown.
+RESET_SIGMAS = (5.0, 5.0, 5.0, 1.0, 1.0, 1.0)
+
+
 class KissOdometry:
     """
     KISS-ICP odometry that also estimates each increment's covariance (eq. 13).
@@ -26,10 +30,8 @@ class KissOdometry:
 
     def __init__(self, config: OdometryConfig | None = None):
         from kiss_icp.config import load_config
-        from kiss_icp.mapping import get_voxel_hash_map
         from kiss_icp.preprocess import get_preprocessor
         from kiss_icp.registration import get_registration
-        from kiss_icp.threshold import get_threshold_estimator
         self.config = config or OdometryConfig()
         c = self.config.internal
         kiss = load_config(None)
@@ -45,13 +47,20 @@ class KissOdometry:
         self.kiss_config = kiss
         self._preprocessor = get_preprocessor(kiss)
         self._registration = get_registration(kiss)
-        self._map = get_voxel_hash_map(kiss)
-        self._threshold = get_threshold_estimator(kiss)
+        self._new_map()
         self._drift = DriftModel(self.config)
         self.last_pose = np.eye(4)
         self._last_delta = np.eye(4)
         self._cumulative = np.zeros((6, 6))
         self._last_stamp = -np.inf
+        self.rejected_in_a_row, self.resets = 0, 0
+
+    def _new_map(self):
+        """Start an empty local map and a fresh adaptive threshold (at start, on a reset)."""
+        from kiss_icp.mapping import get_voxel_hash_map
+        from kiss_icp.threshold import get_threshold_estimator
+        self._map = get_voxel_hash_map(self.kiss_config)
+        self._threshold = get_threshold_estimator(self.kiss_config)
 
     def update(self, points_xyz: np.ndarray, stamp: float,
                point_times: np.ndarray | None = None) -> OdometryEstimate:
@@ -61,7 +70,8 @@ class KissOdometry:
         point_times: (N,) per-point times in [0, 1] for deskewing (config.deskew). Returns
         the estimate; the first scan defines the odometry origin (zero covariance). A
         registration with implausible motion for its time step or too few points near the map
-        (noise, a cloud from elsewhere) returns OdometryRejected and changes nothing.
+        (noise, a cloud from elsewhere) returns OdometryRejected and changes nothing; the
+        ``reset_after``-th such scan in a row starts a new map at the last good pose instead.
         """
         from scipy.spatial import cKDTree
         from kiss_icp.voxelization import voxel_down_sample
@@ -86,17 +96,32 @@ class KissOdometry:
             ok = np.isfinite(dist)
             near = float(np.mean(dist < sigma)) if len(dist) else 0.0
             doubt = self._doubt(lie.inverse(self.last_pose) @ pose, stamp, near, sigma)
-            if doubt:  # nothing changes: the next scan registers from the last good pose
-                return OdometryRejected(float(stamp), doubt)
+            if doubt and self.rejected_in_a_row + 1 < self.config.internal.reset_after:
+                self.rejected_in_a_row += 1  # nothing changes: the next scan registers
+                return OdometryRejected(float(stamp), doubt)  # from the last good pose
+            if doubt:  # lost for good (kidnapped, a bag looped): a new map from here on
+                return self._reset(frame_down, float(stamp))
             increment_cov = (self._increment_covariance(moved, map_points, index, ok, pose,
                                                         sigma)
                              + self._drift.covariance(lie.inverse(self.last_pose) @ pose))
+        self.rejected_in_a_row = 0
         increment = lie.inverse(self.last_pose) @ pose
         self._threshold.update_model_deviation(np.linalg.inv(guess) @ pose)
         self._map.update(frame_down, pose)
         self._last_delta, self.last_pose, self._last_stamp = increment, pose, float(stamp)
         self._cumulative = chain_increment(self._cumulative, pose, increment_cov)
         return OdometryEstimate(float(stamp), pose, increment, increment_cov,
+                                self._cumulative.copy())
+
+    def _reset(self, frame_down, stamp: float) -> OdometryEstimate:
+        """Start a new map at the last good pose; the step gets RESET_SIGMAS of uncertainty."""
+        self._new_map()
+        self._map.update(frame_down, self.last_pose)
+        self._last_delta, self._last_stamp = np.eye(4), stamp
+        self.rejected_in_a_row, self.resets = 0, self.resets + 1
+        increment_cov = np.diag(np.square(RESET_SIGMAS))
+        self._cumulative = chain_increment(self._cumulative, self.last_pose, increment_cov)
+        return OdometryEstimate(stamp, self.last_pose.copy(), np.eye(4), increment_cov,
                                 self._cumulative.copy())
 
     def _doubt(self, increment, stamp, inlier_fraction, sigma_m) -> str | None:
