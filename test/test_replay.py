@@ -7,6 +7,7 @@ The schedule is asserted on a fake clock; wall-clock timing is measured, not ass
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -327,6 +328,75 @@ def test_replay_loops_until_interrupted(sequence, bags, monkeypatch):
     assert summary['interrupted'] and summary['loops'] >= 2
     assert summary['messages'] == {'/points': summary['total']} and summary['total'] > 30
     assert not listener.truth  # --topics left /ground_truth out
-    # The second pass repeats the first, bit for bit.
+    # The second pass repeats the first, bit for bit, but for the header stamps: moved on by
+    # the bag's span + one period, so that the stamps keep increasing (a detector refuses
+    # stamps that go back).
     first, second = listener.clouds[0][1], listener.clouds[len(sequence)][1]
     assert bytes(first.data) == bytes(second.data) == sequence[0].tobytes()
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in listener.clouds]
+    assert np.all(np.diff(stamps) > 0)
+    period = (stamps[len(sequence) - 1] - stamps[0]) / (len(sequence) - 1)
+    assert stamps[len(sequence)] - stamps[len(sequence) - 1] == pytest.approx(period, rel=1e-3)
+
+
+def faulty_bag(out, sequence, unknown_type=False, wrong_schema=False):
+    """Write a 3-scan MCAP bag with a topic of an unknown type, or clouds that are not."""
+    from overlapnet_ros.data.rosbag import pointcloud2_message
+    from rosbags.typesys import get_types_from_msg
+    store = get_typestore_copy()
+    if unknown_type:
+        store.register(get_types_from_msg('int32 x', 'my_pkg/msg/Foo'))
+    with Writer(out, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        clouds = writer.add_connection('/points', 'sensor_msgs/msg/PointCloud2', typestore=store)
+        custom = (writer.add_connection('/custom', 'my_pkg/msg/Foo', typestore=store)
+                  if unknown_type else None)
+        for i in range(3):
+            stamp_ns = 10**9 + i * 10**8
+            if wrong_schema:  # an Odometry's bytes under the PointCloud2 type
+                raw = store.serialize_cdr(pose_of_odometry_message(i), 'nav_msgs/msg/Odometry')
+            else:
+                raw = store.serialize_cdr(pointcloud2_message(sequence[i], stamp_ns * 1e-9,
+                                                              'velodyne'),
+                                          'sensor_msgs/msg/PointCloud2')
+            writer.write(clouds, stamp_ns, raw)
+            if custom is not None:
+                foo = store.types['my_pkg/msg/Foo'](x=i)
+                writer.write(custom, stamp_ns, store.serialize_cdr(foo, 'my_pkg/msg/Foo'))
+    return out
+
+
+def get_typestore_copy():
+    from rosbags.typesys import get_typestore, Stores
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def pose_of_odometry_message(i):
+    from overlapnet_ros.data.rosbag import odometry_message
+    return odometry_message(np.eye(4), 1.0 + 0.1 * i)
+
+
+def test_zero_length_wrong_schema_and_unknown_types(sequence, bags, tmp_path):
+    env = env_for(64)
+    empty = tmp_path / 'empty'
+    shutil.copytree(bags['mcap'], empty)
+    storage = next(empty.glob('*.mcap'))
+    storage.write_bytes(b'')  # zero-length storage file
+    wrong = faulty_bag(tmp_path / 'wrong', sequence, wrong_schema=True)
+    unknown = faulty_bag(tmp_path / 'unknown', sequence, unknown_type=True)
+    results = {name: subprocess.run(replay_command(bag, '--rate', 20), env=env,
+                                    capture_output=True, text=True, timeout=120)
+               for name, bag in (('empty', empty), ('wrong', wrong), ('unknown', unknown))}
+    for name in ('empty', 'wrong'):
+        assert results[name].returncode == 2, results[name].stderr
+    assert str(storage) in results['empty'].stderr or str(empty) in results['empty'].stderr
+    assert str(wrong) in results['wrong'].stderr and '/points' in results['wrong'].stderr
+    played = results['unknown']
+    assert played.returncode == 0, played.stderr
+    assert 'skipping topics of unknown message types: /custom (my_pkg/msg/Foo)' in played.stderr
+    summary = json.loads(played.stdout.strip().splitlines()[-1])
+    assert summary['messages'] == {'/points': 3}
+    assert summary['skipped_topics'] == {'/custom': 'my_pkg/msg/Foo'}
+    # Asked for by name, an unknown type is an error naming the bag and the topic.
+    named = subprocess.run(replay_command(unknown, '--topics', '/custom'), env=env,
+                           capture_output=True, text=True, timeout=60)
+    assert named.returncode == 2 and f'{unknown}: /custom: no Python message type' in named.stderr

@@ -11,6 +11,8 @@ Run through ``overlapnet replay BAG`` (``overlapnet_ros.cli.replay``).
 import importlib
 from pathlib import Path
 import signal
+import struct
+import sys
 import threading
 import time
 
@@ -57,6 +59,27 @@ class _HeldInterrupt:
             raise KeyboardInterrupt
 
 
+def _header_first(cls) -> bool:
+    """Whether a message class starts with a std_msgs/Header (its stamp can be shifted)."""
+    return next(iter(cls.get_fields_and_field_types().values()), None) == 'std_msgs/Header'
+
+
+def shift_header_stamp(raw: bytes, offset_ns: int) -> bytes:
+    """
+    Move the header stamp of a serialised message by offset_ns; other bytes untouched.
+
+    raw: little-endian CDR (the 4-byte encapsulation, then std_msgs/Header's stamp sec int32
+    and nanosec uint32). Big-endian or short messages are returned as they are.
+    """
+    if not offset_ns or len(raw) < 12 or raw[:2] != b'\x00\x01':
+        return raw
+    sec, nanosec = struct.unpack_from('<iI', raw, 4)
+    total = sec * 10**9 + nanosec + offset_ns
+    out = bytearray(raw)
+    struct.pack_into('<iI', out, 4, total // 10**9, total % 10**9)
+    return bytes(out)
+
+
 def _wait_for_subscribers(publishers: dict, count: int, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -97,7 +120,20 @@ def replay(bag_path, rate: float = 1.0, topics=None, clock_hz: float = 0.0,
         raise ValueError(f'{bag_path}: no topic {", ".join(unknown)} (bag topics: '
                          f'{", ".join(sorted(types))})')
     types = {t: m for t, m in types.items() if not topics or t in topics}
-    classes = {topic: message_class(msgtype) for topic, msgtype in types.items()}
+    classes, unknown_types = {}, {}
+    for topic, msgtype in types.items():
+        try:
+            classes[topic] = message_class(msgtype)
+        except ValueError as error:
+            if topics:  # asked for by name: that is an error
+                raise ValueError(f'{bag_path}: {topic}: {error}') from None
+            unknown_types[topic] = msgtype
+    if unknown_types:
+        print(f'{bag_path}: skipping topics of unknown message types: '
+              + ', '.join(f'{t} ({m})' for t, m in unknown_types.items()), file=sys.stderr)
+        if not classes:
+            raise ValueError(f'{bag_path}: no topic of a known message type to play')
+        types = {t: m for t, m in types.items() if t in classes}
     pacer = Pacer(rate, clock_hz)
     # argv of our own: the CLI's flags are not ROS arguments. Ctrl-C stays a Python
     # KeyboardInterrupt (rclpy's handler would shut the context down mid-publish).
@@ -107,7 +143,7 @@ def replay(bag_path, rate: float = 1.0, topics=None, clock_hz: float = 0.0,
     node = rclpy.create_node('overlapnet_replay')
     counts = dict.fromkeys(types, 0)
     summary = {'bag': str(bag_path), 'rate': rate, 'messages': counts, 'loops': 0,
-               'wall_s': 0.0, 'bag_s': 0.0}
+               'wall_s': 0.0, 'bag_s': 0.0, 'skipped_topics': unknown_types}
     start = time.monotonic()
     held = _HeldInterrupt()
     main_thread = threading.current_thread() is threading.main_thread()
@@ -133,25 +169,31 @@ def replay(bag_path, rate: float = 1.0, topics=None, clock_hz: float = 0.0,
         def tick(bag_ns):
             clock.publish(Clock(clock=Time(sec=bag_ns // 10**9, nanosec=bag_ns % 10**9)))
 
+        headed = {t for t, cls in classes.items() if _header_first(cls)}
+        offset = 0  # ns added to every stamp on this lap: stamps keep increasing
         while True:
             first = last = None
+            n = 0
             for topic, msgtype, stamp_ns, raw in iter_replay_messages(bag_path, set(types)):
                 if topic not in checked:  # a type mismatch is the bag's fault: say so once
                     _check_deserialises(bag_path, topic, msgtype, raw, classes[topic])
                     checked.add(topic)
+                if offset and topic in headed:
+                    raw = shift_header_stamp(raw, offset)
                 pacer.wait(stamp_ns, tick if clock else None)
                 if clock:
-                    pacer.tick_at_stamp(stamp_ns, tick)
+                    pacer.tick_at_stamp(stamp_ns + offset, tick)
                 with held:  # the summary counts exactly what was published
                     publishers[topic].publish(raw)
                     counts[topic] += 1
                 first = stamp_ns if first is None else first
-                last = stamp_ns
+                last, n = stamp_ns, n + 1
             summary['loops'] += 1
             if first is not None:
                 summary['bag_s'] = round((last - first) * 1e-9, 6)
             if not loop or first is None:
                 break
+            offset += (last - first) + max((last - first) // max(n - 1, 1), 10**6)
             pacer.reset()
         summary['wall_s'] = round(time.monotonic() - start, 3)
         deadline = time.monotonic() + ack_timeout_s
