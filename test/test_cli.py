@@ -20,7 +20,7 @@ import yaml
 # The console script that setup.py installs next to the interpreter (the user's command).
 OVERLAPNET = Path(sys.executable).with_name('overlapnet')
 VERBS = ('convert', 'convert-keras', 'demo', 'evaluate', 'export', 'ground-truth', 'infer',
-         'preprocess', 'replay', 'simulate', 'train')
+         'preprocess', 'replay', 'simulate', 'soak', 'train')
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 ROS_DOMAIN = 57  # not used by the other tests that start DDS participants
 
@@ -48,7 +48,7 @@ def test_help_lists_every_verb():
     ('convert', 'SOURCE'), ('convert-keras', '--channels'), ('demo', '--scans'),
     ('evaluate', '--query-stride'), ('export', '--fp32'), ('ground-truth', '--pairs'),
     ('infer', '--weights'), ('preprocess', '--fov-up'), ('replay', '--rate'),
-    ('simulate', '--seed'), ('train', '--max-steps')])
+    ('simulate', '--seed'), ('soak', '--minutes'), ('train', '--max-steps')])
 def test_every_verb_has_its_own_help(verb, option, capsys):
     from overlapnet_ros.cli import main
     with pytest.raises(SystemExit) as done:

@@ -21,12 +21,17 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
 from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.ros.detector_node import REFUSED
 from overlapnet_ros.ros.messages import pose_to_matrix
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
+
+# Where a received cloud ends up (with the kinds refused at intake, scans_<kind>).
+DONE = ('scans_searched', 'scans_dropped_load', 'scans_dropped_odometry',
+        'scans_odometry_rejected')
 
 
 class Collector(Node):
@@ -35,7 +40,7 @@ class Collector(Node):
     def __init__(self, context=None):
         super().__init__('overlapnet_demo_collector', context=context)
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.loops, self.odometry, self.diagnostics = [], {}, {}
+        self.loops, self.odometry, self.diagnostics, self.graph_diagnostics = [], {}, {}, {}
         self.create_subscription(Float64MultiArray, '/loop_closures', self._loop, reliable)
         self.create_subscription(Odometry, '/overlapnet/odometry', self._odometry, reliable)
         self.create_subscription(DiagnosticArray, '/diagnostics', self._diagnostics, 10)
@@ -49,18 +54,23 @@ class Collector(Node):
 
     def _diagnostics(self, msg):
         for status in msg.status:
+            values = {v.key: v.value for v in status.values}
             if 'detector' in status.name:
-                self.diagnostics = {v.key: v.value for v in status.values}
+                self.diagnostics = values
+            elif 'pose graph' in status.name:
+                self.graph_diagnostics = values
 
 
-def _node(module: str, params: dict, log: Path, env: dict) -> subprocess.Popen:
+def start_node(module: str, params: dict, log: Path, env: dict) -> subprocess.Popen:
+    """Start a node module in its own process with ``-p key:=value`` overrides."""
     args = [sys.executable, '-m', module, '--ros-args']
     for key, value in params.items():
         args += ['-p', f'{key}:={value}']
     return subprocess.Popen(args, stdout=log.open('w'), stderr=subprocess.STDOUT, env=env)
 
 
-def _stop(process: subprocess.Popen, timeout: float = 30.0) -> int:
+def stop_node(process: subprocess.Popen, timeout: float = 30.0) -> int:
+    """SIGINT, then SIGKILL after ``timeout``; returns the exit code."""
     if process.poll() is None:
         process.send_signal(signal.SIGINT)
         try:
@@ -70,7 +80,7 @@ def _stop(process: subprocess.Popen, timeout: float = 30.0) -> int:
     return process.wait()
 
 
-def _wait_for_pose_graph(collector: Collector, processes: dict, timeout_s: float):
+def wait_for_pose_graph(collector: Collector, processes: dict, timeout_s: float):
     """
     Wait until the detector's odometry and loop publishers have matched the pose graph.
 
@@ -90,13 +100,19 @@ def _wait_for_pose_graph(collector: Collector, processes: dict, timeout_s: float
     raise RuntimeError(f'the detector did not match the pose graph within {timeout_s:.0f} s')
 
 
-def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
-                     n_scans: int, drain_timeout_s: float = 120.0) -> dict:
-    """Replay ``bag`` into the two nodes; returns loops, odometry, diagnostics, exit codes."""
+def node_environment() -> dict:
+    """Loopback DDS on a domain of this process's own (also set in os.environ)."""
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
     env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    return env
+
+
+def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
+                     n_scans: int, drain_timeout_s: float = 120.0) -> dict:
+    """Replay ``bag`` into the two nodes; returns loops, odometry, diagnostics, exit codes."""
+    env = node_environment()
     context = rclpy.Context()  # its own context: callers may hold another one
     rclpy.init(context=context)
     collector = Collector(context)
@@ -104,14 +120,14 @@ def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
     executor.add_node(collector)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
-    pose_graph = _node('overlapnet_ros.ros.pose_graph_node',
-                       {'trajectory_out': str(out / 'pose_graph'), 'path_period_s': 2.0},
-                       out / 'pose_graph.log', env)
-    detector = _node('overlapnet_ros.ros.detector_node', detector_params,
-                     out / 'detector.log', env)
+    pose_graph = start_node('overlapnet_ros.ros.pose_graph_node',
+                            {'trajectory_out': str(out / 'pose_graph'), 'path_period_s': 2.0},
+                            out / 'pose_graph.log', env)
+    detector = start_node('overlapnet_ros.ros.detector_node', detector_params,
+                          out / 'detector.log', env)
     try:
-        _wait_for_pose_graph(collector, {'pose_graph': pose_graph, 'detector': detector},
-                             timeout_s=120.0)
+        wait_for_pose_graph(collector, {'pose_graph': pose_graph, 'detector': detector},
+                            timeout_s=120.0)
         replay = subprocess.run(
             [sys.executable, '-m', 'overlapnet_ros.cli', 'replay', str(bag), '--rate',
              str(rate), '--topics', '/points', '--wait-for-subscribers', '1',
@@ -122,7 +138,8 @@ def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
         deadline = time.monotonic() + drain_timeout_s
         while time.monotonic() < deadline and detector.poll() is None:
             d = collector.diagnostics
-            done = float(d.get('scans_searched', 0)) + float(d.get('scans_dropped_load', 0))
+            done = sum(float(v) for k, v in d.items() if k in DONE or k.startswith('scans_')
+                       and k[6:] in REFUSED)
             # A cloud lost on the way (a full reader history) shows as a stamp gap.
             arrived = float(d.get('scans_received', 0)) + float(d.get('scans_missed_upstream', 0))
             if d and done >= float(d.get('scans_received', n_scans)) and arrived >= n_scans:
@@ -130,7 +147,7 @@ def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
             time.sleep(0.5)
         time.sleep(2.0)  # the last loop records and diagnostics
     finally:
-        codes = {'detector': _stop(detector), 'pose_graph': _stop(pose_graph)}
+        codes = {'detector': stop_node(detector), 'pose_graph': stop_node(pose_graph)}
         executor.shutdown()
         spinner.join(10.0)  # a spin thread left running aborts the interpreter at exit
         collector.destroy_node()

@@ -1,0 +1,116 @@
+"""
+The soak run: a bag replayed in a loop into both nodes for a long time, sampled as it goes.
+
+``soak`` starts the pose graph and the detector (demo_run's helpers), replays the bag with
+``overlapnet replay --loop`` (each lap's stamps moved on, so they keep increasing), and
+every ``every_s`` seconds records the resident memory of each node with its worker
+processes, the detector's latency percentiles and both nodes' counters, one JSON line per
+sample. Its summary compares the first and the last third of the run.
+"""
+
+import json
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+from overlapnet_ros.ros.demo_run import (Collector, node_environment, start_node, stop_node,
+                                         wait_for_pose_graph)
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+
+DETECTOR_KEYS = ('scans_received', 'scans_searched', 'scans_dropped_load', 'cache_entries',
+                 'loops_published', 'scans_stale_stamp', 'scans_odometry_rejected',
+                 'intake_ms_p95', 'search_ms_p95', 'odometry_ms_p95')
+GRAPH_KEYS = ('odometry_nodes', 'loops_received', 'loops_added', 'loops_rejected',
+              'last_update_ms')
+
+
+def tree_rss_mb(pid: int) -> float:
+    """Resident memory (MB) of a process and its descendants, from /proc."""
+    total, todo = 0, [pid]
+    while todo:
+        current = todo.pop()
+        try:
+            status = Path(f'/proc/{current}/status').read_text()
+            for task in Path(f'/proc/{current}/task').iterdir():
+                todo += [int(c) for c in (task / 'children').read_text().split()]
+        except OSError:  # gone meanwhile
+            continue
+        total += next(int(line.split()[1]) for line in status.splitlines()
+                      if line.startswith('VmRSS'))
+    return total / 1024
+
+
+def soak(bag: Path, out: Path, minutes: float, rate: float, every_s: float,
+         detector_params: dict, report=print) -> dict:
+    """Run the soak; returns the summary (also written to out/summary.json)."""
+    env = node_environment()
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    collector = Collector(context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(collector)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    nodes = {'pose_graph': start_node('overlapnet_ros.ros.pose_graph_node',
+                                      {'trajectory_out': str(out / 'pose_graph')},
+                                      out / 'pose_graph.log', env),
+             'detector': start_node('overlapnet_ros.ros.detector_node', detector_params,
+                                    out / 'detector.log', env)}
+    samples, replay = [], None
+    try:
+        wait_for_pose_graph(collector, nodes, timeout_s=120.0)
+        replay = subprocess.Popen(
+            [sys.executable, '-m', 'overlapnet_ros.cli', 'replay', str(bag), '--rate', str(rate),
+             '--topics', '/points', '--loop', '--wait-for-subscribers', '1'],
+            env=env, stdout=(out / 'replay.json').open('w'), stderr=subprocess.STDOUT)
+        start = time.monotonic()
+        with (out / 'samples.jsonl').open('w') as file:
+            while time.monotonic() - start < 60.0 * minutes:
+                time.sleep(every_s)
+                for name, process in nodes.items():
+                    if process.poll() is not None:
+                        raise RuntimeError(f'the {name} node exited with {process.returncode}')
+                d, g = collector.diagnostics, collector.graph_diagnostics
+                sample = {'t_s': round(time.monotonic() - start, 1),
+                          **{f'rss_mb_{n}': round(tree_rss_mb(p.pid), 1)
+                             for n, p in nodes.items()},
+                          **{k: float(d[k]) for k in DETECTOR_KEYS if k in d},
+                          **{f'graph_{k}': float(g[k]) for k in GRAPH_KEYS if k in g}}
+                samples.append(sample)
+                file.write(json.dumps(sample) + '\n')
+                file.flush()
+                report(json.dumps(sample))
+    finally:
+        if replay is not None and replay.poll() is None:
+            replay.send_signal(signal.SIGINT)
+            replay.wait(30)
+        codes = {name: stop_node(process) for name, process in nodes.items()}
+        executor.shutdown()
+        spinner.join(10.0)
+        collector.destroy_node()
+        rclpy.try_shutdown(context=context)
+    summary = {'minutes': minutes, 'rate': rate, 'samples': len(samples),
+               'exit_codes': codes, **summarise(samples)}
+    (out / 'summary.json').write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def summarise(samples: list) -> dict:
+    """Medians of the first and last third of the samples, and the final counters."""
+    third = max(len(samples) // 3, 1)
+    keys = ('rss_mb_detector', 'rss_mb_pose_graph', 'intake_ms_p95', 'search_ms_p95',
+            'graph_last_update_ms')
+    out = {}
+    for key in keys:
+        values = [s[key] for s in samples if key in s]
+        if values:
+            out[key] = {'first_third_median': float(np.median(values[:third])),
+                        'last_third_median': float(np.median(values[-third:])),
+                        'max': float(max(values))}
+    out['final'] = samples[-1] if samples else {}
+    return out
