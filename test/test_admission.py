@@ -79,10 +79,32 @@ def test_ten_rejections_in_a_row_start_a_new_map(kitti_root):
     outs = [odometry.update(scan(*s), 0.5 + 0.1 * k) for k, s in enumerate(foreign)]
     assert all(isinstance(o, OdometryRejected) for o in outs[:9])
     reset = outs[9]  # the 10th: a new map where the last good pose was
-    assert isinstance(reset, OdometryEstimate) and odometry.resets == 1
+    assert isinstance(reset, OdometryEstimate) and reset.reset and odometry.resets == 1
     np.testing.assert_allclose(reset.pose, last.pose)
     assert np.sqrt(reset.increment_cov[0, 0]) == 5.0
     assert isinstance(odometry.update(scan('08', 5), 1.5), OdometryEstimate)
+
+
+def test_a_reset_starts_a_new_cache_session_so_the_gate_lets_the_old_scans_through(
+        kitti_root):
+    from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+    detector = LoopDetector(DetectorConfig.model_validate(
+        {'selector': {'exclude_recent': 0}, 'odometry': {'internal': {'reset_after': 2}},
+         'cache': {'keyframe_distance_m': 0.0, 'keyframe_angle_deg': 0.0}}))
+
+    def track(seq, i, stamp):
+        cloud = np.fromfile(kitti_root / seq / 'velodyne' / f'{i:06d}.bin',
+                            np.float32).reshape(-1, 4)
+        return detector.track(detector.embed(cloud, stamp))
+    for i in range(3):
+        track('00', i, 0.1 * i)
+    assert track('08', 0, 0.3).rejected and detector.cache.session == 0
+    after = track('08', 5, 0.4)  # the 2nd rejection in a row: a reset, a new session
+    assert after.odometry.reset and detector.cache.session == 1
+    assert detector.counters['odometry_resets'] == 1
+    gate = detector.selector.gate(detector.cache, after.scan.index + 1, after.pose, after.cov)
+    old = detector.cache.sessions[gate.rows] == 0
+    assert old.sum() == 3 and np.isnan(gate.mahalanobis[old]).all()  # ungated
 
 
 @pytest.fixture

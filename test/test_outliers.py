@@ -63,3 +63,21 @@ def test_chi2_statistics_and_threshold():
     assert residual_chi2(err, np.diag([4.0] * 6)) == pytest.approx(24.0)
     cov = np.diag([0.5] * 6)
     assert gate_chi2(err, cov, cov) == pytest.approx(6.0)
+
+
+def test_chain_covariances_of_many_pairs_match_one_at_a_time():
+    from overlapnet_ros.core.mapping.outliers import chain_covariances
+    rng = np.random.default_rng(5)
+    n = 30
+    odometry = np.tile(np.eye(4), (n, 1, 1))
+    sums = np.zeros((n, 6, 6))
+    for k in range(1, n):
+        step = lie.exp(rng.normal(0, 0.2, 6))
+        odometry[k] = odometry[k - 1] @ step
+        a = rng.normal(size=(6, 6))
+        sums[k] = sums[k - 1] + a @ a.T * 1e-3
+    match, query = rng.integers(0, n, 50), rng.integers(0, n, 50)
+    batch = chain_covariances(odometry, sums, match, query)
+    for k, (m, q) in enumerate(zip(match, query)):
+        np.testing.assert_allclose(batch[k], chain_covariance(odometry, sums, m, q),
+                                   atol=1e-12)

@@ -236,3 +236,28 @@ def test_position_gate_covariance_matches_sampling():
     d_empirical = np.sqrt(positions.mean(0) @ np.linalg.solve(empirical, positions.mean(0)))
     d_gate = gate_distances('position', poses[i], cums[i], poses[j:j + 1], cums[j:j + 1])[0]
     assert d_gate == pytest.approx(d_empirical, rel=0.05)
+
+
+def test_descriptor_shortlist_keeps_the_most_similar_and_survives_save_and_load(tmp_path):
+    rng = np.random.default_rng(3)
+    cache = FeatureCache((4, 6), descriptor_dim=8)
+    descriptors = rng.normal(size=(40, 8))
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    for i, d in enumerate(descriptors):
+        cache.append(float(i), torch.rand(4, 6), scan_index=i, descriptor=d)
+    query = descriptors[7] + 0.05 * rng.normal(size=8)
+    selector = CandidateSelector(SelectorConfig(descriptor_top_k=5))
+    rows = np.arange(3, 40)[::-1]  # gated rows in any order (e.g. nearest first)
+    kept = selector.shortlist(cache, rows, query)
+    best = np.argsort(-(descriptors[rows] @ query))[:5]
+    assert np.array_equal(kept, np.sort(best)) and rows[kept[0]] != rows[0]
+    assert 7 in rows[kept]
+    # no descriptor, k 0, or fewer rows than k: every row
+    assert np.array_equal(selector.shortlist(cache, rows, None), np.arange(len(rows)))
+    assert len(CandidateSelector(SelectorConfig(descriptor_top_k=0)).shortlist(
+        cache, rows, query)) == len(rows)
+    assert np.array_equal(selector.shortlist(cache, rows[:4], query), np.arange(4))
+    loaded = FeatureCache.load(cache.save(tmp_path / 'cache'))
+    assert loaded.descriptor_dim == 8
+    np.testing.assert_array_equal(loaded.descriptors, cache.descriptors)
+    np.testing.assert_allclose(cache.descriptors.astype(float), descriptors, atol=1e-3)

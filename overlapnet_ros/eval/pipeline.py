@@ -9,7 +9,10 @@ older than ``exclude_recent``), so that the same head evaluations serve both:
 - (a) ``ours_no_prior``: no odometry prior, the best predicted overlap per query;
 - (b) ``ours_prior``: the 3-sigma Mahalanobis gate of the propagated odometry covariance,
   computed from the pass's odometry with the selector's own gate function, then
-  CovNearestOfTop10 (``selector.rank_candidates``) among the gated candidates.
+  CovNearestOfTop10 (``selector.rank_candidates``) among the gated candidates;
+- with a descriptor head, (c) ``ours_descriptor``: the global descriptor alone (cosine), and
+  (d) ``ours_two_stage``: the descriptor's top ``descriptor_top_k`` ranked by overlap, as
+  the detector searches without a prior.
 
 The baselines (Scan Context, M2DP, range histogram) describe the same scans in the same pass
 and rank the same candidates. Ground-truth overlap (eq. 3) is computed only for the pairs
@@ -31,7 +34,7 @@ from overlapnet_ros.eval.icp import icp_experiment, Verifications
 from overlapnet_ros.eval.loops import node_loops, optimise
 from overlapnet_ros.eval.metrics import icp_summary, RECALL_N, runtime_summary, yaw_summary
 from overlapnet_ros.eval.ranking import (add_prior, gated_positions, prior_selector,
-                                         rank_baseline, rank_ours)
+                                         rank_baseline, rank_ours, rank_two_stage)
 from overlapnet_ros.eval.scoring import detector_for_evaluation, query_indices, score_sequence
 from overlapnet_ros.eval.truth import compute_truth, ground_truth_pairs, overlap_map_query
 
@@ -99,6 +102,11 @@ class EvaluationPipeline:
         scoring, config, tick = self.scoring, self.config, time.perf_counter()
         n_keep = max(max(RECALL_N), self.n_1pct)
         self.rankings = rank_ours(scoring, self.selector, n_keep)
+        if scoring.model_descriptors is not None:  # a model with a descriptor head
+            scoring.timings_ms['descriptor_search'] = []
+            self.rankings.update(rank_two_stage(
+                scoring, self.used.selector.descriptor_top_k or 25, n_keep,
+                scoring.timings_ms['descriptor_search']))
         for name, baseline in self.baselines.items():
             scoring.timings_ms[f'{name}_match'] = []
             self.rankings[name] = rank_baseline(baseline, scoring.descriptors[name], scoring,
@@ -173,6 +181,10 @@ class EvaluationPipeline:
                  for k in range(len(self.scoring.queries))]
         timings['heads_no_prior'] = timings.pop('heads')
         timings['heads_gated_estimate'] = [per_candidate * g for g in gated]
+        if 'descriptor_search' in timings:  # the two-stage search scores only the top k
+            k = self.used.selector.descriptor_top_k or 25
+            timings['heads_two_stage_estimate'] = [
+                per_candidate * min(k, len(c)) for c in self.scoring.candidates]
         return timings
 
     def _write(self, metrics: dict):

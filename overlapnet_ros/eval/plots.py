@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 import numpy as np
 
 LABELS = {'ours_no_prior': 'Ours (no prior)', 'ours_prior': 'Ours, CovNearestOfTop10',
+          'ours_descriptor': 'Ours, descriptor alone', 'ours_two_stage': 'Ours, two-stage',
           'scan_context': 'Scan Context', 'm2dp': 'M2DP', 'histogram': 'Histogram'}
 
 

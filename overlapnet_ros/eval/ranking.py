@@ -101,3 +101,33 @@ def rank_baseline(baseline, descriptors: np.ndarray, scoring: ScoringPass, n_kee
         if len(order):
             ranking.scores[k] = -float(dist[order[0]])
     return ranking
+
+
+def rank_two_stage(scoring: ScoringPass, k: int, n_keep: int, timings: list) -> dict:
+    """
+    Rank by the descriptor alone (cosine) and by the two-stage search, from the same pass.
+
+    Two-stage: the descriptor's top ``k`` candidates ranked by the heads' overlap (scored
+    in the pass), then the rest in descriptor order; its score is the top overlap. timings
+    gets the descriptor stage's time per query (one matrix product), ms.
+    """
+    out = {name: Ranking([], np.full(len(scoring.queries), np.nan), [])
+           for name in ('ours_descriptor', 'ours_two_stage')}
+    d = scoring.model_descriptors
+    for i, (q, cand, overlap) in enumerate(zip(scoring.queries, scoring.candidates,
+                                               scoring.overlaps)):
+        tick = time.perf_counter()
+        similarity = d[cand] @ d[q] if len(cand) else np.zeros(0)
+        by_descriptor = np.argsort(-similarity, kind='stable')
+        timings.append(1e3 * (time.perf_counter() - tick))
+        top = by_descriptor[:k]
+        order = np.concatenate([top[np.argsort(-overlap[top], kind='stable')],
+                                by_descriptor[k:]])
+        for name, ranked, score in (('ours_descriptor', by_descriptor, similarity),
+                                    ('ours_two_stage', order, overlap)):
+            r = out[name]
+            r.ranked.append(cand[ranked[:n_keep]])
+            r.eligible.append(cand)
+            if len(ranked):
+                r.scores[i] = score[ranked[0]]
+    return out

@@ -27,7 +27,8 @@ class ScoringPass:
     yaws_deg (K_q,) of the heads. poses (N, 4, 4), covariances (N, 6, 6) world-frame
     cumulative P and pose_covariances_ros (N, 6, 6): the odometry. descriptors: baseline
     name -> (N, ...). timings_ms: stage -> list of per-scan or per-query times. mahalanobis:
-    per query (K_q,) distances of the candidates (``ranking.add_prior``).
+    per query (K_q,) distances of the candidates (``ranking.add_prior``). model_descriptors:
+    (N, D) the network's global descriptors, None without a descriptor head.
     """
 
     queries: np.ndarray
@@ -40,6 +41,7 @@ class ScoringPass:
     descriptors: dict
     timings_ms: dict = field(default_factory=dict)
     mahalanobis: list = field(default_factory=list)
+    model_descriptors: np.ndarray | None = None
 
 
 class ScoringSelector:
@@ -65,6 +67,10 @@ class ScoringSelector:
         if self.max_candidates and len(rows) > self.max_candidates:
             rows = rows[::math.ceil(len(rows) / self.max_candidates)]
         return Gate(rows, np.full(len(rows), np.nan))
+
+    def shortlist(self, cache, rows, descriptor) -> np.ndarray:
+        """Keep every row: the heads score them all (the two-stage ranking is the ranker's)."""
+        return np.arange(len(rows))
 
     def rank(self, overlaps, mahalanobis_distances=None) -> np.ndarray:
         """Verify nothing during the pass."""
@@ -117,9 +123,12 @@ def score_sequence(detector, sequence, queries, baselines: dict,
     timings = {k: [] for k in ('embed', 'odometry', 'heads', 'heads_per_candidate')}
     timings.update({f'{name}_describe': [] for name in baselines})
     kept = {'candidates': [], 'overlaps': [], 'yaws_deg': []}
+    model_descriptors = []
     for i in tqdm(range(n), desc='pipeline', unit='scan', disable=not progress):
         points = sequence[i]
-        result = detector.process(points, float(sequence.timestamps[i]))
+        scan = detector.embed(points, float(sequence.timestamps[i]))
+        model_descriptors.append(scan.descriptor)
+        result = detector.search(scan)
         if result.odometry is not None:
             poses[i], covs[i] = result.odometry.pose, result.odometry.cumulative_cov
             covs_ros[i] = result.odometry.pose_covariance_ros()
@@ -139,4 +148,6 @@ def score_sequence(detector, sequence, queries, baselines: dict,
             timings[f'{name}_describe'].append(1e3 * (time.perf_counter() - tick))
     descriptors = {name: np.stack(d) for name, d in described.items()}
     return ScoringPass(np.asarray(queries, np.int64), kept['candidates'], kept['overlaps'],
-                       kept['yaws_deg'], poses, covs, covs_ros, descriptors, timings)
+                       kept['yaws_deg'], poses, covs, covs_ros, descriptors, timings,
+                       model_descriptors=None if model_descriptors[0] is None
+                       else np.stack(model_descriptors))

@@ -236,6 +236,7 @@ class DetectorNode(Node):
         values = {'scans_received': self.counts['received'],
                   **{f'scans_{kind}': self.counts[kind] for kind in REFUSED},
                   'scans_odometry_rejected': d.counters['odometry_rejected'],
+                  'odometry_resets': d.counters['odometry_resets'],
                   'scans_tracked': self.tracker.processed,
                   'scans_dropped_odometry': self.tracker.dropped,
                   'odometry_errors': self.tracker.errors,

@@ -22,7 +22,8 @@ from overlapnet_ros.ros.demo_run import (Collector, node_environment, start_node
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
-DETECTOR_KEYS = ('scans_received', 'scans_searched', 'scans_dropped_load', 'cache_entries',
+DETECTOR_KEYS = ('scans_received', 'scans_tracked', 'scans_searched', 'scans_dropped_load',
+                 'scans_dropped_odometry', 'odometry_queue_length', 'cache_entries',
                  'loops_published', 'scans_stale_stamp', 'scans_odometry_rejected',
                  'intake_ms_p95', 'search_ms_p95', 'odometry_ms_p95')
 GRAPH_KEYS = ('odometry_nodes', 'loops_received', 'loops_added', 'loops_rejected',

@@ -3,12 +3,13 @@ The online loop-closure pipeline, ROS-free: what the ``detector`` node runs on e
 
 Three stages, so a node can keep scan intake and odometry off the loop search:
 
-- ``embed(points, stamp)``: range/normal(/intensity) images and the leg embedding (fast,
-  every scan);
+- ``embed(points, stamp)``: range/normal(/intensity) images, the leg embedding and the global
+  descriptor (fast, every scan);
 - ``track(embedded)``: odometry (and its covariance), then the scan's entry in the feature
   cache; every scan, in order;
-- ``search(tracked)``: the Mahalanobis gate over the feature cache, the delta and
-  correlation heads on the gated candidates in batches, the ranking (best overlap or
+- ``search(tracked)``: the Mahalanobis gate over the feature cache, the global-descriptor
+  shortlist of the gated candidates (``descriptor_top_k``), the delta and correlation heads
+  on those in batches, the ranking (best overlap or
   CovNearestOfTopK), yaw-seeded ICP on the best candidates. Returns a ``SearchResult``
   with the loop, if any. A node may skip it under load; ``track`` and ``search`` may run
   on two threads (a lock guards the cache).
@@ -29,6 +30,7 @@ from overlapnet_ros.core.detection.admission import StampGuard
 from overlapnet_ros.core.detection.checkpoints import (CheckpointError, CheckpointStore,
                                                        model_fingerprint)
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
+from overlapnet_ros.core.detection.heads import Heads
 from overlapnet_ros.core.detection.loops import verify_ranked
 from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig
 from overlapnet_ros.core.detection.odometry.estimate import OdometryRejected
@@ -80,33 +82,6 @@ class DetectorConfig(BaseModel):
     verification: VerificationConfig = VerificationConfig()
 
 
-class _Heads:
-    """Delta and correlation heads of a loaded model: the fast CPU path, or the model on CUDA."""
-
-    def __init__(self, model, device: str):
-        self.device = device
-        self.model = model.to(device)
-        if device == 'cpu':
-            from overlapnet_ros.core.network.inference import FastOverlapNet
-            self.fast = FastOverlapNet(model)
-
-    @torch.no_grad()
-    def embed(self, image: np.ndarray) -> torch.Tensor:
-        if self.device == 'cpu':
-            return self.fast.embed(image[None])[0]
-        return self.model.embed(torch.as_tensor(image[None], device=self.device))[0].cpu()
-
-    @torch.no_grad()
-    def match(self, query: torch.Tensor, candidates: torch.Tensor):
-        if self.device == 'cpu':
-            return self.fast.overlap_and_yaw(query.float(), candidates.float())
-        left = query.float().to(self.device)[None]
-        right = candidates.float().to(self.device)
-        overlap, logits = self.model.heads(left.expand(len(right), -1, -1), right,
-                                           blocked=True)
-        return overlap.double().cpu().numpy(), self.model.yaw_deg(logits)
-
-
 class LoopDetector:
     """The pipeline with its state: odometry, feature cache, stored scans for ICP, counters."""
 
@@ -126,16 +101,18 @@ class LoopDetector:
             raise ValueError(f'the model expects {model.config.height}x{model.config.width} '
                              f'images, the projection makes {c.projection.height}x'
                              f'{c.projection.width}')
-        self.heads = _Heads(model, c.device)
+        self.heads = Heads(model, c.device)
         self.odometry = get_odometry(c.odometry)
         self.selector = CandidateSelector(c.selector)
         self.verifier = make_verifier(c.verification)
         shape = (128, model.config.feature_width)
-        self.cache, self.scans = FeatureCache(shape, c.cache), ScanStore()
+        self.cache = FeatureCache(shape, c.cache, model.config.descriptor_dim)
+        self.scans = ScanStore()
         self._restore(shape, model_fingerprint(model))
         self.n_offered = int(self.cache.scan_indices.max()) + 1 if len(self.cache) else 0
         self.stamps = StampGuard(c.max_stamp_jump_s)
         self.counters = {'tracked': 0, 'scans': 0, 'no_odometry': 0, 'odometry_rejected': 0,
+                         'odometry_resets': 0,
                          'gated': 0, 'evaluated': 0, 'loops': 0, 'rejected': 0}
         self._lock = threading.Lock()  # the cache and stored clouds: tracker vs search
 
@@ -151,10 +128,11 @@ class LoopDetector:
         self.stamps.check(float(stamp))  # ScanRefused: never reaches odometry or cache
         image = scan_input(points, self.model_config, projection=self.config.projection)
         feature = self.heads.embed(image)
+        descriptor = self.heads.describe(feature)
         index = self.n_offered
         self.n_offered += 1
         return EmbeddedScan(index, float(stamp), points, feature,
-                            1e3 * (time.perf_counter() - start), point_times)
+                            1e3 * (time.perf_counter() - start), point_times, descriptor)
 
     def track(self, scan: EmbeddedScan) -> TrackedScan:
         """
@@ -173,6 +151,10 @@ class LoopDetector:
             self.counters['no_odometry'] += 1
         pose = None if estimate is None else estimate.pose
         cov = None if estimate is None else estimate.cumulative_cov
+        if estimate is not None and estimate.reset:  # relocalise: no gate to the scans before
+            with self._lock:
+                self.cache.session += 1
+            self.counters['odometry_resets'] += 1
         with self._lock:
             self._remember(scan, pose, cov)
         self.counters['tracked'] += 1
@@ -194,13 +176,14 @@ class LoopDetector:
         tock = time.perf_counter()
         with self._lock:  # rows shift when the tracker appends: read them together
             gate = self.selector.gate(self.cache, scan.index, tracked.pose, tracked.cov)
-            rows = gate.rows
+            kept = self.selector.shortlist(self.cache, gate.rows, scan.descriptor)
+            rows, distances = gate.rows[kept], gate.mahalanobis[kept]
             # still encoded (uint8: a quarter of float32); decoded one batch at a time below
             batches = [self.cache.encoded(rows[i:i + c.head_batch])
                        for i in range(0, len(rows), c.head_batch)]
             indices = self.cache.scan_indices[rows] if len(rows) else np.zeros(0, int)
             stamps = self.cache.stamps[rows]
-        result.n_gated = len(rows)
+        result.n_gated = len(gate.rows)
         overlaps, yaws = np.zeros(0), np.zeros(0)
         if len(rows):
             parts = [self.heads.match(scan.feature, self.cache.codec.decode(batch))
@@ -212,10 +195,10 @@ class LoopDetector:
         result.timings_ms['heads'] = 1e3 * (tick - tock)
         if c.keep_scores:
             result.candidate_indices, result.overlaps = indices, overlaps
-            result.yaws_deg, result.mahalanobis = yaws, gate.mahalanobis
+            result.yaws_deg, result.mahalanobis = yaws, distances
 
         found = verify_ranked(
-            self.selector.rank(overlaps, gate.mahalanobis), indices, stamps, overlaps, yaws,
+            self.selector.rank(overlaps, distances), indices, stamps, overlaps, yaws,
             scan.stamp,
             lambda match, yaw: self.verifier.verify(scan.points, self._cloud(match), yaw),
             c.verify_top)
@@ -255,7 +238,8 @@ class LoopDetector:
         # Only a keyframe's cloud is prepared; its bytes count against cache.max_bytes.
         cloud = self.verifier.prepare_scan(scan.points) if self.cache.is_keyframe(pose) else None
         row = self.cache.append(scan.stamp, scan.feature, pose, cov, scan_index=scan.index,
-                                extra_bytes=0 if cloud is None else cloud.nbytes)
+                                extra_bytes=0 if cloud is None else cloud.nbytes,
+                                descriptor=scan.descriptor)
         if row is not None:
             self.scans[scan.index] = cloud
         if len(self.scans) > len(self.cache):  # the cache dropped its oldest rows

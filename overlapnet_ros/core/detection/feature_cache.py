@@ -7,9 +7,7 @@ and bounds on entries and bytes (with what the caller keeps beside them: stored 
 memory finite; ``save``/``load`` resume a node, new entries in a new session (no gate across).
 """
 
-from dataclasses import asdict, dataclass
-import json
-import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -20,9 +18,11 @@ from overlapnet_ros.core.geometry.poses import rotation_angle_deg
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 
-CACHE_VERSION = 2  # 2: named row tensors (feature_codec) and extra bytes; 1: one fp16 tensor
-_FEATURES_FILE, _META_FILE = 'features.pt', 'meta.npz'
-_META = ('_stamps', '_poses', '_covs', '_scan_indices', '_sessions', '_extra_bytes')
+# 2: named row tensors (feature_codec), extra bytes, descriptors; 1: one fp16 tensor
+CACHE_VERSION = 2
+FEATURES_FILE, META_FILE = 'features.pt', 'meta.npz'
+_META = ('_stamps', '_poses', '_covs', '_scan_indices', '_sessions', '_extra_bytes',
+         '_descriptors')
 
 
 class FeatureCacheConfig(BaseModel):
@@ -66,9 +66,11 @@ class FeatureCache:
     (``stamps`` etc.) and of ``view()`` is entry r.
     """
 
-    def __init__(self, feature_shape, config: FeatureCacheConfig | None = None):
+    def __init__(self, feature_shape, config: FeatureCacheConfig | None = None,
+                 descriptor_dim: int = 0):
         self.config = config or FeatureCacheConfig()
         self.feature_shape = tuple(int(s) for s in feature_shape)
+        self.descriptor_dim = int(descriptor_dim)
         self.codec = FeatureCodec(self.config.feature_storage, self.feature_shape)
         self.stats = FeatureCacheStats()
         self.session = 0
@@ -85,7 +87,8 @@ class FeatureCache:
                 '_covs': np.full((capacity, 6, 6), np.nan),
                 '_scan_indices': np.zeros(capacity, np.int64),
                 '_sessions': np.zeros(capacity, np.int64),
-                '_extra_bytes': np.zeros(capacity, np.int64)}
+                '_extra_bytes': np.zeros(capacity, np.int64),
+                '_descriptors': np.zeros((capacity, self.descriptor_dim), np.float16)}
         if old is not None:
             for name, tensor in rows.items():
                 tensor[:n].copy_(old[name][self._start:self._end])
@@ -149,6 +152,11 @@ class FeatureCache:
         return self._scan_indices[self._start:self._end]
 
     @property
+    def descriptors(self) -> np.ndarray:
+        """Global descriptors, (N, D) float16 of unit length; D = 0 without a descriptor head."""
+        return self._descriptors[self._start:self._end]
+
+    @property
     def sessions(self) -> np.ndarray:
         """(N,) session of each entry; 0 for a fresh cache, +1 per ``load``."""
         return self._sessions[self._start:self._end]
@@ -167,7 +175,7 @@ class FeatureCache:
 
     def append(self, stamp: float, feature, pose: np.ndarray | None = None,
                cumulative_cov: np.ndarray | None = None, scan_index: int | None = None,
-               extra_bytes: int = 0) -> int | None:
+               extra_bytes: int = 0, descriptor=None) -> int | None:
         """
         Offer one scan's embedding; returns its row, or None when skipped or refused.
 
@@ -175,6 +183,7 @@ class FeatureCache:
         cumulative_cov (6, 6) from the odometry, or None. scan_index defaults to the count
         of scans offered so far (so the selector's recency window counts scans, not rows).
         extra_bytes: what the caller keeps beside this entry, counted against ``max_bytes``.
+        descriptor: (D,) global descriptor, required when the cache has ``descriptor_dim``.
         """
         feature = torch.as_tensor(feature)
         if feature.shape != self.feature_shape and feature.shape[1:] == self.feature_shape:
@@ -202,6 +211,8 @@ class FeatureCache:
         self._poses[row] = np.nan if pose is None else pose
         self._covs[row] = np.nan if cumulative_cov is None else cumulative_cov
         self._extra_bytes[row] = extra_bytes
+        if self.descriptor_dim:
+            self._descriptors[row] = np.asarray(descriptor, np.float16).reshape(-1)
         self._extra_total += int(extra_bytes)
         self._end += 1
         self.stats.appended += 1
@@ -256,65 +267,12 @@ class FeatureCache:
         self._start, self._end = 0, n
 
     def save(self, directory) -> Path:
-        """Write features.pt (the live rows' stored tensors) and meta.npz; returns the dir."""
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        # clone(): torch.save of a slice would write the whole preallocated storage.
-        rows = {k: t[self._start:self._end].clone() for k, t in self._rows.items()}
-        torch.save(rows, directory / (_FEATURES_FILE + '.tmp'))
-        stats = json.dumps(asdict(self.stats))
-        with open(directory / (_META_FILE + '.tmp'), 'wb') as f:
-            np.savez(f, version=CACHE_VERSION, feature_shape=np.array(self.feature_shape),
-                     feature_storage=self.codec.storage, stamps=self.stamps, poses=self.poses,
-                     covariances=self.covariances, scan_indices=self.scan_indices,
-                     sessions=self.sessions, extra_bytes=self._extra_bytes[self._start:self._end],
-                     session=self.session, stats=stats, config=self.config.model_dump_json())
-        os.replace(directory / (_FEATURES_FILE + '.tmp'), directory / _FEATURES_FILE)
-        os.replace(directory / (_META_FILE + '.tmp'), directory / _META_FILE)
-        return directory
+        """Write features.pt and meta.npz (feature_cache_files.py); returns the dir."""
+        from overlapnet_ros.core.detection.feature_cache_files import save_cache
+        return save_cache(self, directory)
 
     @classmethod
     def load(cls, directory, config: FeatureCacheConfig | None = None) -> 'FeatureCache':
-        """
-        Read a saved cache (version 1 or 2); new entries start a new session.
-
-        config: None uses the saved one; a smaller bound trims the oldest entries; another
-        ``feature_storage`` re-encodes. Raises FileNotFoundError / ValueError on missing or
-        inconsistent files.
-        """
-        directory = Path(directory)
-        for name in (_FEATURES_FILE, _META_FILE):
-            if not (directory / name).is_file():
-                raise FileNotFoundError(f'{directory}: no {name} (not a saved feature cache)')
-        meta = np.load(directory / _META_FILE, allow_pickle=False)
-        version = int(meta['version'])
-        if version not in (1, CACHE_VERSION):
-            raise ValueError(f'{directory}: cache version {version}, expected {CACHE_VERSION}')
-        shape = tuple(int(s) for s in meta['feature_shape'])
-        n = len(meta['stamps'])
-        saved = torch.load(directory / _FEATURES_FILE, weights_only=True, map_location='cpu')
-        storage = str(meta['feature_storage']) if version > 1 else 'float16'
-        if version == 1 and isinstance(saved, torch.Tensor):
-            saved = {'codes': saved}
-        codec = FeatureCodec(storage, shape)
-        if not codec.matches(saved, n):
-            raise ValueError(f'{directory}: features do not match meta.npz ({n} x {shape})')
-        if config is None:  # a version 1 config gets today's defaults for what it lacks
-            config = FeatureCacheConfig.model_validate_json(str(meta['config']))
-        cache = cls(shape, config.model_copy(
-            update={'initial_capacity': max(config.initial_capacity, n)}))
-        for name, tensor in codec.transcode(saved, cache.codec).items():
-            cache._rows[name][:n].copy_(tensor)
-        for name, key in (('_stamps', 'stamps'), ('_poses', 'poses'), ('_covs', 'covariances'),
-                          ('_scan_indices', 'scan_indices'), ('_sessions', 'sessions')):
-            getattr(cache, name)[:n] = meta[key]
-        if version > 1:
-            cache._extra_bytes[:n] = meta['extra_bytes']
-        cache._end = n
-        cache._extra_total = int(cache._extra_bytes[:n].sum())
-        cache.stats = FeatureCacheStats(**json.loads(str(meta['stats'])))
-        cache.session = int(meta['session']) + 1
-        # Poses of the old session are in another odometry frame: no keyframe test against them.
-        cache._last_kept_pose = None
-        cache._drop_oldest_while(0, 0)  # a smaller bound than the saved one
-        return cache
+        """Read a saved cache; new entries start a new session (feature_cache_files.py)."""
+        from overlapnet_ros.core.detection.feature_cache_files import load_cache
+        return load_cache(cls, directory, config)

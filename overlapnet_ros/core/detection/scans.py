@@ -20,6 +20,7 @@ class EmbeddedScan:
     A scan after intake: its points, stamp and (128, W') leg embedding.
 
     point_times: (N,) per-point times normalised to [0, 1] for KISS-ICP deskewing, or None.
+    descriptor: (D,) float32 global descriptor, None without a descriptor head.
     """
 
     index: int
@@ -28,6 +29,7 @@ class EmbeddedScan:
     feature: torch.Tensor
     embed_ms: float
     point_times: np.ndarray | None = None
+    descriptor: np.ndarray | None = None
 
 
 @dataclass

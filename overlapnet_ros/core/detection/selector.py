@@ -1,8 +1,9 @@
 """
 Loop-candidate selection: recency window, Mahalanobis gate, ranking of predicted overlaps.
 
-The gate is eq. 16 with a calibrated radius; the ranking 'best_overlap' or the paper's
-CovNearestOfTop10.
+The gate is eq. 16 with a calibrated radius; with a descriptor head, the shortlist keeps
+the gated candidates whose global descriptors are most similar to the query's (the first
+stage of the two-stage search); the ranking 'best_overlap' or the paper's CovNearestOfTop10.
 
 The gate tests the hypothesis "the query is at the candidate's place": with the odometry's
 relative pose ``T_ji = T_j^-1 T_i`` and its chain covariance (covariance.py), the distance
@@ -50,6 +51,10 @@ class SelectorConfig(BaseModel):
         'position within this radius of the candidate (scans metres apart still overlap)')
     max_candidates: Optional[int] = Field(
         None, gt=0, description='keep at most this many gated candidates, nearest first')
+    descriptor_top_k: int = Field(
+        25, ge=0, description='with a model that has a descriptor head: only the gated '
+        'candidates with the most similar global descriptors (cosine) go to the heads; '
+        '0: all of them (the paper)')
     mode: Literal['best_overlap', 'cov_nearest_of_top_k'] = 'cov_nearest_of_top_k'
     top_k: int = Field(10, gt=0)
     min_overlap: float = Field(0.3, ge=0, le=1, description='predicted overlap to accept')
@@ -169,6 +174,20 @@ class CandidateSelector:
         return gate_candidates(self.config, query_scan_index, cache.scan_indices, query_pose,
                                query_cov, cache.poses, cache.covariances, cache.sessions,
                                cache.session)
+
+    def shortlist(self, cache, rows: np.ndarray, descriptor) -> np.ndarray:
+        """
+        Return the positions in ``rows`` of the descriptor top k (the two-stage first stage).
+
+        descriptor: the query's (D,) global descriptor, or None (no head: every position).
+        The positions are in increasing order.
+        """
+        k = self.config.descriptor_top_k
+        if not k or descriptor is None or not cache.descriptor_dim or len(rows) <= k:
+            return np.arange(len(rows))
+        similarity = cache.descriptors[rows].astype(np.float32) @ np.asarray(descriptor,
+                                                                             np.float32)
+        return np.sort(np.argpartition(-similarity, k - 1)[:k])
 
     def rank(self, overlaps, mahalanobis_distances=None) -> np.ndarray:
         """Order head outputs of the gated rows (see ``rank_candidates``)."""

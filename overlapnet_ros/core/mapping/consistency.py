@@ -76,31 +76,46 @@ class PairwiseConsistency:
         alive = np.flatnonzero(self._alive)
         if not len(alive):
             return set()
-        edges = self._edges[np.ix_(alive, alive)]
         index = {self.keys[v]: i for i, v in enumerate(alive)}
         kept = [index[k] for k in keep if k in index]
-        best = self._grow(edges, kept)
+        edges = self._edges[np.ix_(alive, alive)]
         degree = edges.sum(1)
+        best = self._grow(edges, kept)
+        covered = set()  # members of cliques grown from a seed: growing from them repeats
         for seed in np.argsort(-degree, kind='stable')[:SEEDS]:
             if degree[seed] + 1 <= len(best):
                 break
+            if seed in covered:
+                continue
             clique = self._grow(edges, [int(seed)])
+            covered.update(clique)
             if len(clique) > len(best):
                 best = clique
         return {self.keys[alive[i]] for i in best}
 
     @staticmethod
     def _grow(edges: np.ndarray, clique: list) -> list:
-        """Extend a clique greedily by the candidate with the most candidate neighbours."""
+        """
+        Extend a clique greedily by the candidate with the most candidate neighbours.
+
+        The ranking is recomputed only when a taken vertex rules out other candidates, so
+        a set that agrees with itself (true loops, the usual case) costs O(n) per vertex.
+        """
         candidates = np.ones(len(edges), bool)
         for v in clique:
             candidates &= edges[v]
         clique = list(clique)
         while candidates.any():
-            inner = edges[np.ix_(candidates, candidates)].sum(1)
-            v = int(np.flatnonzero(candidates)[np.argmax(inner)])
-            clique.append(v)
-            candidates &= edges[v]
+            pool = np.flatnonzero(candidates)
+            inner = edges[np.ix_(pool, pool)].sum(1)
+            for v in pool[np.argsort(-inner, kind='stable')]:
+                if not candidates[v]:
+                    continue
+                left = int(candidates.sum())
+                clique.append(int(v))
+                candidates &= edges[v]
+                if candidates.sum() < left - 1:  # others ruled out: rank the rest again
+                    break
         return clique
 
     def _consistent(self, match, query, measured, cov, nodes) -> np.ndarray:
@@ -111,8 +126,9 @@ class PairwiseConsistency:
         z_a, z_b = self._measured, measured
         o_m = lie.inverse(odom[self._match]) @ odom[match]  # O(m_a -> m_b)
         o_q = lie.inverse(odom[query]) @ odom[self._query]  # O(q_b -> q_a)
-        cov_m = np.stack([nodes.chain_covariance(a, match) for a in self._match])
-        cov_q = np.stack([nodes.chain_covariance(query, a) for a in self._query])
+        n = len(self._match)
+        cov_m = nodes.chain_covariances(self._match, np.full(n, match))
+        cov_q = nodes.chain_covariances(np.full(n, query), self._query)
         # E = X1 X2 X3 X4 with X1 = Z_a^-1, X2 = O(m_a -> m_b), X3 = Z_b, X4 = O(q_b -> q_a)
         after3 = z_b @ o_q
         after2 = o_m @ after3

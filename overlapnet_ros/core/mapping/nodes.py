@@ -12,7 +12,7 @@ from typing import Optional
 import numpy as np
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.mapping.gtsam_tangent import adjoint
-from overlapnet_ros.core.mapping.outliers import chain_covariance
+from overlapnet_ros.core.mapping.outliers import chain_covariance, chain_covariances
 
 
 class OdometryNodes:
@@ -74,3 +74,9 @@ class OdometryNodes:
         """Odometry-chain covariance (6, 6) of the relative pose from match to query."""
         n = self._count
         return chain_covariance(self._odom[:n], self._chain_cov[:n], match, query)
+
+    def chain_covariances(self, match: np.ndarray, query: np.ndarray) -> np.ndarray:
+        """(K, 6, 6) ``chain_covariance`` of K node pairs at once."""
+        n = self._count
+        return chain_covariances(self._odom[:n], self._chain_cov[:n], np.asarray(match),
+                                 np.asarray(query))

@@ -60,6 +60,18 @@ def chain_covariance(odometry: np.ndarray, chain_sums: np.ndarray, match: int,
     return cov
 
 
+def chain_covariances(odometry: np.ndarray, chain_sums: np.ndarray, match: np.ndarray,
+                      query: np.ndarray) -> np.ndarray:
+    """``chain_covariance`` for (K,) arrays of node pairs at once: (K, 6, 6)."""
+    lo, hi = np.minimum(match, query), np.maximum(match, query)
+    cov = lie.transport(chain_sums[hi] - chain_sums[lo], adjoint(lie.inverse(odometry[hi])))
+    flip = query == lo
+    if flip.any():
+        cov[flip] = lie.transport(cov[flip], adjoint(
+            lie.inverse(odometry[lo[flip]]) @ odometry[hi[flip]]))
+    return cov
+
+
 def gate_chi2(innovation: np.ndarray, chain_cov: np.ndarray, loop_cov: np.ndarray) -> float:
     """Chi-square of a (6,) innovation against loop noise + odometry-chain covariance."""
     return float(innovation @ np.linalg.solve(chain_cov + loop_cov, innovation))

@@ -23,7 +23,8 @@ class OdometryEstimate:
     pose: (4, 4) T_odom_sensor; increment: (4, 4) T_prev^-1 T (identity for the first scan);
     increment_cov: (6, 6) its covariance in the scan's frame, ROS order x y z roll pitch yaw
     (m^2, rad^2); cumulative_cov: (6, 6) P, world (left-perturbation) covariance of ``pose``
-    in (rho, phi) order, the quantity to store per scan for the gate.
+    in (rho, phi) order, the quantity to store per scan for the gate. reset: the source
+    lost track and started over here (a new local map): earlier poses are not comparable.
     """
 
     stamp: float
@@ -31,6 +32,7 @@ class OdometryEstimate:
     increment: np.ndarray
     increment_cov: np.ndarray
     cumulative_cov: np.ndarray
+    reset: bool = False
 
     def pose_covariance_ros(self) -> np.ndarray:
         """(6, 6) pose covariance as nav_msgs/Odometry carries it (parent axes, ROS order)."""

@@ -122,7 +122,7 @@ class KissOdometry:
         increment_cov = np.diag(np.square(RESET_SIGMAS))
         self._cumulative = chain_increment(self._cumulative, self.last_pose, increment_cov)
         return OdometryEstimate(stamp, self.last_pose.copy(), np.eye(4), increment_cov,
-                                self._cumulative.copy())
+                                self._cumulative.copy(), reset=True)
 
     def _doubt(self, increment, stamp, inlier_fraction, sigma_m) -> str | None:
         """Why a registration is not to be trusted (implausible motion, few inliers), or None."""

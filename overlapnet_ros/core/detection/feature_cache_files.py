@@ -1,0 +1,87 @@
+"""
+Saving and loading a ``FeatureCache``: features.pt (the stored row tensors) and meta.npz.
+
+Each file is written beside its final name and renamed into place; a checkpoint
+(checkpoints.py) makes the pair atomic as a whole. Version 2 files may carry the global
+descriptors (absent: a cache without them); version 1 (one float16 tensor) still loads.
+"""
+
+from dataclasses import asdict
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+from overlapnet_ros.core.detection.feature_cache import (CACHE_VERSION, FeatureCacheConfig,
+                                                         FeatureCacheStats, FEATURES_FILE,
+                                                         META_FILE)
+from overlapnet_ros.core.detection.feature_codec import FeatureCodec
+import torch
+
+
+def save_cache(cache, directory) -> Path:
+    """Write a cache's live rows (features.pt) and metadata (meta.npz); returns the dir."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    # clone(): torch.save of a slice would write the whole preallocated storage.
+    rows = {k: t[cache._start:cache._end].clone() for k, t in cache._rows.items()}
+    torch.save(rows, directory / (FEATURES_FILE + '.tmp'))
+    stats = json.dumps(asdict(cache.stats))
+    with open(directory / (META_FILE + '.tmp'), 'wb') as f:
+        np.savez(f, version=CACHE_VERSION, feature_shape=np.array(cache.feature_shape),
+                 feature_storage=cache.codec.storage, stamps=cache.stamps, poses=cache.poses,
+                 covariances=cache.covariances, scan_indices=cache.scan_indices,
+                 sessions=cache.sessions, extra_bytes=cache._extra_bytes[cache._start:cache._end],
+                 descriptors=cache.descriptors,
+                 session=cache.session, stats=stats, config=cache.config.model_dump_json())
+    os.replace(directory / (FEATURES_FILE + '.tmp'), directory / FEATURES_FILE)
+    os.replace(directory / (META_FILE + '.tmp'), directory / META_FILE)
+    return directory
+
+
+def load_cache(cls, directory, config: FeatureCacheConfig | None = None):
+    """
+    Read a saved cache into ``cls`` (version 1 or 2); new entries start a new session.
+
+    config: None uses the saved one; a smaller bound trims the oldest entries; another
+    ``feature_storage`` re-encodes. Raises FileNotFoundError / ValueError on missing or
+    inconsistent files.
+    """
+    directory = Path(directory)
+    for name in (FEATURES_FILE, META_FILE):
+        if not (directory / name).is_file():
+            raise FileNotFoundError(f'{directory}: no {name} (not a saved feature cache)')
+    meta = np.load(directory / META_FILE, allow_pickle=False)
+    version = int(meta['version'])
+    if version not in (1, CACHE_VERSION):
+        raise ValueError(f'{directory}: cache version {version}, expected {CACHE_VERSION}')
+    shape = tuple(int(s) for s in meta['feature_shape'])
+    n = len(meta['stamps'])
+    saved = torch.load(directory / FEATURES_FILE, weights_only=True, map_location='cpu')
+    storage = str(meta['feature_storage']) if version > 1 else 'float16'
+    if version == 1 and isinstance(saved, torch.Tensor):
+        saved = {'codes': saved}
+    codec = FeatureCodec(storage, shape)
+    if not codec.matches(saved, n):
+        raise ValueError(f'{directory}: features do not match meta.npz ({n} x {shape})')
+    if config is None:  # a version 1 config gets today's defaults for what it lacks
+        config = FeatureCacheConfig.model_validate_json(str(meta['config']))
+    descriptors = meta['descriptors'] if 'descriptors' in meta else np.zeros((n, 0))
+    cache = cls(shape, config.model_copy(
+        update={'initial_capacity': max(config.initial_capacity, n)}), descriptors.shape[1])
+    cache._descriptors[:n] = descriptors
+    for name, tensor in codec.transcode(saved, cache.codec).items():
+        cache._rows[name][:n].copy_(tensor)
+    for name, key in (('_stamps', 'stamps'), ('_poses', 'poses'), ('_covs', 'covariances'),
+                      ('_scan_indices', 'scan_indices'), ('_sessions', 'sessions')):
+        getattr(cache, name)[:n] = meta[key]
+    if version > 1:
+        cache._extra_bytes[:n] = meta['extra_bytes']
+    cache._end = n
+    cache._extra_total = int(cache._extra_bytes[:n].sum())
+    cache.stats = FeatureCacheStats(**json.loads(str(meta['stats'])))
+    cache.session = int(meta['session']) + 1
+    # Poses of the old session are in another odometry frame: no keyframe test against them.
+    cache._last_kept_pose = None
+    cache._drop_oldest_while(0, 0)  # a smaller bound than the saved one
+    return cache
