@@ -30,7 +30,9 @@ import pytest
 from scipy.stats import chi2
 import yaml
 
-METHODS = ('ours_no_prior', 'ours_prior', 'scan_context', 'm2dp', 'histogram')
+# the two-stage methods: the checkpoints here have a descriptor head (ModelConfig's default)
+METHODS = ('ours_no_prior', 'ours_prior', 'ours_descriptor', 'ours_two_stage', 'scan_context',
+           'm2dp', 'histogram')
 PLOTS = ('pr_curves.png', 'recall_at_n.png', 'overlap_map.png', 'trajectories.png',
          'yaw_error.png', 'icp_error.png')
 LOOP_OVERLAP = 0.3
@@ -157,6 +159,28 @@ def test_prior_ranking_gates_then_takes_the_nearest_of_the_top_k():
     # Scored against every candidate, as the other methods are.
     np.testing.assert_array_equal(rankings['ours_prior'].eligible[0], [0, 1, 2, 3, 4])
     assert rankings['ours_prior'].scores[0] == 0.8
+
+
+def test_two_stage_ranking_takes_the_descriptor_top_k_by_overlap():
+    from overlapnet_ros.eval.ranking import rank_two_stage
+    poses = _out_and_back(n=20)
+    scoring = _scoring(poses, [15], 10, lambda gt: gt)
+    scoring.overlaps[0] = np.array([0.9, 0.8, 0.7, 0.6, 0.95])
+    # descriptors: the query (15) is most like candidates 2, 1, 3, then 0, 4
+    d = np.zeros((20, 2))
+    d[:, 0] = 1.0
+    d[15] = [1.0, 0.0]
+    for scan, angle in zip(range(5), (1.0, 0.3, 0.1, 0.5, 1.4)):
+        d[scan] = [np.cos(angle), np.sin(angle)]
+    scoring.model_descriptors = d
+    times = []
+    rankings = rank_two_stage(scoring, k=3, n_keep=5, timings=times)
+    np.testing.assert_array_equal(rankings['ours_descriptor'].ranked[0], [2, 1, 3, 0, 4])
+    # the top 3 by the descriptor (2, 1, 3) ordered by overlap, then the rest by descriptor
+    np.testing.assert_array_equal(rankings['ours_two_stage'].ranked[0], [1, 2, 3, 0, 4])
+    assert rankings['ours_two_stage'].scores[0] == 0.8
+    assert rankings['ours_descriptor'].scores[0] == pytest.approx(np.cos(0.1))
+    assert len(times) == 1
 
 
 def test_a_true_loop_outside_the_gate_is_a_miss_of_the_prior_method():
@@ -536,7 +560,8 @@ def test_real_kitti_sample_with_kiss_icp(kitti_dir, loop_kitti, tmp_path):
                      '--query-stride', 1, '--baselines', 'scan_context,histogram',
                      '--max-icp', 2, '--quiet']) == 0
     metrics = json.loads((out / 'metrics.json').read_text())
-    check_structure(metrics, ('ours_no_prior', 'ours_prior', 'scan_context', 'histogram'))
+    check_structure(metrics, ('ours_no_prior', 'ours_prior', 'ours_descriptor', 'ours_two_stage',
+                              'scan_context', 'histogram'))
     assert metrics['sequence']['queries'] == 6
     assert metrics['methods']['ours_no_prior']['n_with_loop'] == 6
     assert metrics['ate_m']['odometry'] < 0.5  # KISS-ICP tracks the real drive

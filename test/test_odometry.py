@@ -194,6 +194,26 @@ def test_kiss_floor_is_per_metre_standing_still_and_dropped_scans(kitti_dir):
     assert per_scan_standing > 1.3 * per_scan_every
 
 
+def test_dropped_scans_are_bridged_by_a_guess_constant_in_time(kitti_dir):
+    """
+    KITTI 00 scans 0-3, then 7 and 9 (the ones between dropped), stamped as recorded.
+
+    The constant-velocity guess scales with the stamp gap (4 scan periods, then 2), so the
+    chain still matches the ground truth within 10 cm; with a per-scan guess the first
+    registration after the gap starts 2.1 m short of the answer.
+    """
+    seq = KittiSequence(kitti_dir)
+    odometry = KissOdometry(OdometryConfig())
+    order = [0, 1, 2, 3, 7, 9]
+    poses = [odometry.update(seq[i], 0.1 * i).pose for i in order]
+    guess = odometry._predicted_motion(0.1 * 9 + 0.3)  # 3 periods of the last (2-period) step
+    truth = [lie.inverse(seq.poses[0]) @ seq.poses[i] for i in order]
+    for pose, true in zip(poses, truth):
+        assert np.linalg.norm(pose[:3, 3] - true[:3, 3]) < 0.1
+    step = np.linalg.norm((lie.inverse(poses[-2]) @ poses[-1])[:3, 3])
+    assert np.linalg.norm(guess[:3, 3]) == pytest.approx(1.5 * step, rel=1e-3)
+
+
 def _planar_track(n, rate_hz=100.0):
     stamps = np.arange(n) / rate_hz
     xi = np.zeros((n, 6))

@@ -1,7 +1,8 @@
 """
 ``overlapnet soak``: both nodes fed a looped replay for a long time, sampled every 10 s.
 
-Without a bag it simulates the demo's town (seed 0) and replays that. The detector gets the
+Without a bag it simulates the demo's town (seed 0), drives it there and back (so that a
+looped replay never jumps: the end of a lap is its start) and replays that. The detector gets the
 demo's parameters and a bounded cache (``--max-entries``), so memory must level off once
 the bound is reached. Writes samples.jsonl, summary.json and the node logs to ``--out``.
 Not part of ``make test``: a 30-minute run is ``overlapnet soak --minutes 30``.
@@ -10,6 +11,25 @@ Not part of ``make test``: a 30-minute run is ``overlapnet soak --minutes 30``.
 import json
 from pathlib import Path
 import shutil
+
+import numpy as np
+
+
+class ThereAndBack:
+    """A drive and the same drive backwards, 0.1 s apart: a loop with no jump at its ends."""
+
+    def __init__(self, sequence):
+        n = len(sequence)
+        self.sequence = sequence
+        self.order = np.concatenate([np.arange(n), np.arange(n - 2, 0, -1)])
+        self.timestamps = 0.1 * np.arange(len(self.order))
+        self.poses = None if sequence.poses is None else np.asarray(sequence.poses)[self.order]
+
+    def __len__(self):
+        return len(self.order)
+
+    def __getitem__(self, index):
+        return self.sequence[int(self.order[index])]
 
 
 def run(args) -> int:
@@ -25,7 +45,8 @@ def run(args) -> int:
         from overlapnet_ros.data.rosbag import write_sequence_bag
         from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
         bag = out / 'bag'
-        write_sequence_bag(SimulatedSequence(SimulatorConfig(seed=0)), bag, storage='mcap')
+        write_sequence_bag(ThereAndBack(SimulatedSequence(SimulatorConfig(seed=0))), bag,
+                           storage='mcap')
     weights = Path(args.weights) if args.weights else default_weights_path()
     params = {'weights': str(weights), 'cloud_reliability': 'reliable', 'threads': 1,
               'exclude_recent': 100, 'max_candidates': 10, 'verify_top': 1,

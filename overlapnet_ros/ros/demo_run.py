@@ -9,6 +9,7 @@ SIGINT (the pose graph writes its trajectory then) and returns the loop records,
 detector's odometry and its last diagnostics.
 """
 
+from contextlib import contextmanager
 import os
 from pathlib import Path
 import signal
@@ -100,6 +101,25 @@ def wait_for_pose_graph(collector: Collector, processes: dict, timeout_s: float)
     raise RuntimeError(f'the detector did not match the pose graph within {timeout_s:.0f} s')
 
 
+@contextmanager
+def collecting():
+    """Yield a Collector spinning on a context and thread of its own until the block ends."""
+    context = rclpy.Context()  # its own context: callers may hold another one
+    rclpy.init(context=context)
+    collector = Collector(context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(collector)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        yield collector
+    finally:
+        executor.shutdown()
+        spinner.join(10.0)  # a spin thread left running aborts the interpreter at exit
+        collector.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
 def node_environment() -> dict:
     """Loopback DDS on a domain of this process's own (also set in os.environ)."""
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
@@ -113,13 +133,13 @@ def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
                      n_scans: int, drain_timeout_s: float = 120.0) -> dict:
     """Replay ``bag`` into the two nodes; returns loops, odometry, diagnostics, exit codes."""
     env = node_environment()
-    context = rclpy.Context()  # its own context: callers may hold another one
-    rclpy.init(context=context)
-    collector = Collector(context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(collector)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    with collecting() as collector:
+        return _replay_into_nodes(bag, out, detector_params, rate, n_scans, drain_timeout_s,
+                                  env, collector)
+
+
+def _replay_into_nodes(bag, out, detector_params, rate, n_scans, drain_timeout_s, env,
+                       collector) -> dict:
     pose_graph = start_node('overlapnet_ros.ros.pose_graph_node',
                             {'trajectory_out': str(out / 'pose_graph'), 'path_period_s': 2.0},
                             out / 'pose_graph.log', env)
@@ -148,10 +168,6 @@ def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
         time.sleep(2.0)  # the last loop records and diagnostics
     finally:
         codes = {'detector': stop_node(detector), 'pose_graph': stop_node(pose_graph)}
-        executor.shutdown()
-        spinner.join(10.0)  # a spin thread left running aborts the interpreter at exit
-        collector.destroy_node()
-        rclpy.try_shutdown(context=context)
     return {'loops': collector.loops, 'odometry': collector.odometry,
             'diagnostics': collector.diagnostics, 'exit_codes': codes,
             'replay': replay.stdout.strip().splitlines()[-1] if replay.stdout else ''}

@@ -13,14 +13,11 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
-from overlapnet_ros.ros.demo_run import (Collector, node_environment, start_node, stop_node,
+from overlapnet_ros.ros.demo_run import (collecting, node_environment, start_node, stop_node,
                                          wait_for_pose_graph)
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 
 DETECTOR_KEYS = ('scans_received', 'scans_tracked', 'scans_searched', 'scans_dropped_load',
                  'scans_dropped_odometry', 'odometry_queue_length', 'cache_entries',
@@ -50,13 +47,17 @@ def soak(bag: Path, out: Path, minutes: float, rate: float, every_s: float,
          detector_params: dict, report=print) -> dict:
     """Run the soak; returns the summary (also written to out/summary.json)."""
     env = node_environment()
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    collector = Collector(context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(collector)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    with collecting() as collector:
+        samples, codes = _sample(bag, out, minutes, rate, every_s, detector_params, report,
+                                 env, collector)
+    summary = {'minutes': minutes, 'rate': rate, 'samples': len(samples),
+               'exit_codes': codes, **summarise(samples)}
+    (out / 'summary.json').write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _sample(bag, out, minutes, rate, every_s, detector_params, report, env, collector):
+    """Start the nodes and the replay, sample until the time is up; (samples, exit codes)."""
     nodes = {'pose_graph': start_node('overlapnet_ros.ros.pose_graph_node',
                                       {'trajectory_out': str(out / 'pose_graph')},
                                       out / 'pose_graph.log', env),
@@ -91,14 +92,7 @@ def soak(bag: Path, out: Path, minutes: float, rate: float, every_s: float,
             replay.send_signal(signal.SIGINT)
             replay.wait(30)
         codes = {name: stop_node(process) for name, process in nodes.items()}
-        executor.shutdown()
-        spinner.join(10.0)
-        collector.destroy_node()
-        rclpy.try_shutdown(context=context)
-    summary = {'minutes': minutes, 'rate': rate, 'samples': len(samples),
-               'exit_codes': codes, **summarise(samples)}
-    (out / 'summary.json').write_text(json.dumps(summary, indent=2))
-    return summary
+    return samples, codes
 
 
 def summarise(samples: list) -> dict:

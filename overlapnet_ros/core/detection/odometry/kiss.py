@@ -53,6 +53,7 @@ class KissOdometry:
         self._last_delta = np.eye(4)
         self._cumulative = np.zeros((6, 6))
         self._last_stamp = -np.inf
+        self._last_period = 0.0  # seconds the last increment took
         self.rejected_in_a_row, self.resets = 0, 0
 
     def _new_map(self):
@@ -77,12 +78,13 @@ class KissOdometry:
         from kiss_icp.voxelization import voxel_down_sample
         points = np.ascontiguousarray(np.asarray(points_xyz)[:, :3], dtype=np.float64)
         times = np.zeros(len(points)) if point_times is None else np.asarray(point_times, float)
-        frame = self._preprocessor.preprocess(points, times, self._last_delta)
+        motion = self._predicted_motion(float(stamp))
+        frame = self._preprocessor.preprocess(points, times, motion)
         voxel = self.kiss_config.mapping.voxel_size
         frame_down = voxel_down_sample(frame, voxel * 0.5)
         source = voxel_down_sample(frame_down, voxel * 1.5)
         sigma = self._threshold.get_threshold()
-        guess = self.last_pose @ self._last_delta
+        guess = self.last_pose @ motion
         if self._map.empty():  # the first scan is the origin: zero covariance
             pose, increment_cov = guess, np.zeros((6, 6))
         else:
@@ -108,10 +110,28 @@ class KissOdometry:
         increment = lie.inverse(self.last_pose) @ pose
         self._threshold.update_model_deviation(np.linalg.inv(guess) @ pose)
         self._map.update(frame_down, pose)
+        self._last_period = float(stamp) - self._last_stamp if np.isfinite(self._last_stamp) \
+            else 0.0
         self._last_delta, self.last_pose, self._last_stamp = increment, pose, float(stamp)
         self._cumulative = chain_increment(self._cumulative, pose, increment_cov)
         return OdometryEstimate(float(stamp), pose, increment, increment_cov,
                                 self._cumulative.copy())
+
+    def _predicted_motion(self, stamp: float) -> np.ndarray:
+        """
+        KISS-ICP's constant-velocity guess, constant in time rather than per scan.
+
+        The last increment, scaled to the time since the last registered scan: after scans
+        were dropped (or rejected) the guess covers the whole gap, so that the registration
+        starts near the answer instead of one scan's motion short of it (which made each
+        later registration slower, and the next drop likelier).
+        """
+        if self._last_period <= 0 or not np.isfinite(self._last_stamp):
+            return self._last_delta
+        ratio = float(np.clip((stamp - self._last_stamp) / self._last_period, 0.0, 10.0))
+        if abs(ratio - 1.0) < 0.05:  # a regular scan: KISS-ICP's own guess
+            return self._last_delta
+        return lie.exp(ratio * lie.log(self._last_delta))
 
     def _reset(self, frame_down, stamp: float) -> OdometryEstimate:
         """Start a new map at the last good pose; the step gets RESET_SIGMAS of uncertainty."""
