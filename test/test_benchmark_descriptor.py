@@ -53,13 +53,19 @@ def test_benchmark_two_stage_search_on_5000_entries(kitti_dir):
         stages['heads'].append(1e3 * (tack - tock))
         stages['icp'].append(1e3 * (time.perf_counter() - tack))
         assert len(kept) == K
+    describe = []
+    for _ in range(REPEATS):  # what the descriptor head adds to the intake of every scan
+        tick = time.perf_counter()
+        detector.heads.describe(query.feature)
+        describe.append(1e3 * (time.perf_counter() - tick))
     total = np.sum([stages[s] for s in stages], axis=0)
     print(f'\ntwo-stage search, {N_ENTRIES} cached entries, k = {K}, {REPEATS} queries '
           f'({torch.get_num_threads()} torch threads); ICP accepted: {result.accepted}')
     for name, values in list(stages.items()) + [('end to end', total)]:
         print(f'  {name:12s} p50 {np.median(values):7.1f} ms, p95 '
               f'{np.percentile(values, 95):7.1f} ms')
-    print(f'  cache: {cache.descriptors.nbytes / N_ENTRIES:.0f} B of descriptor per entry')
+    print(f'  cache: {cache.descriptors.nbytes / N_ENTRIES:.0f} B of descriptor per entry; '
+          f'the descriptor head at intake p50 {np.median(describe):.1f} ms')
 
 
 @pytest.mark.benchmark
