@@ -18,9 +18,6 @@ from overlapnet_ros.core.geometry.poses import rotation_angle_deg
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 
-# 2: named row tensors (feature_codec), extra bytes, descriptors; 1: one fp16 tensor
-CACHE_VERSION = 2
-FEATURES_FILE, META_FILE = 'features.pt', 'meta.npz'
 _META = ('_stamps', '_poses', '_covs', '_scan_indices', '_sessions', '_extra_bytes',
          '_descriptors')
 
@@ -65,6 +62,8 @@ class FeatureCache:
     feature_shape: one embedding's, e.g. (128, 450) (C, W'); row r of the row arrays
     (``stamps`` etc.) and of ``view()`` is entry r.
     """
+
+    config_class, stats_class = FeatureCacheConfig, FeatureCacheStats  # for load_cache
 
     def __init__(self, feature_shape, config: FeatureCacheConfig | None = None,
                  descriptor_dim: int = 0):

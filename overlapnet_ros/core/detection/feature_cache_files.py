@@ -12,11 +12,12 @@ import os
 from pathlib import Path
 
 import numpy as np
-from overlapnet_ros.core.detection.feature_cache import (CACHE_VERSION, FeatureCacheConfig,
-                                                         FeatureCacheStats, FEATURES_FILE,
-                                                         META_FILE)
 from overlapnet_ros.core.detection.feature_codec import FeatureCodec
 import torch
+
+# 2: named row tensors (feature_codec), extra bytes, descriptors; 1: one fp16 tensor
+CACHE_VERSION = 2
+FEATURES_FILE, META_FILE = 'features.pt', 'meta.npz'
 
 
 def save_cache(cache, directory) -> Path:
@@ -39,7 +40,7 @@ def save_cache(cache, directory) -> Path:
     return directory
 
 
-def load_cache(cls, directory, config: FeatureCacheConfig | None = None):
+def load_cache(cls, directory, config=None):
     """
     Read a saved cache into ``cls`` (version 1 or 2); new entries start a new session.
 
@@ -65,7 +66,7 @@ def load_cache(cls, directory, config: FeatureCacheConfig | None = None):
     if not codec.matches(saved, n):
         raise ValueError(f'{directory}: features do not match meta.npz ({n} x {shape})')
     if config is None:  # a version 1 config gets today's defaults for what it lacks
-        config = FeatureCacheConfig.model_validate_json(str(meta['config']))
+        config = cls.config_class.model_validate_json(str(meta['config']))
     descriptors = meta['descriptors'] if 'descriptors' in meta else np.zeros((n, 0))
     cache = cls(shape, config.model_copy(
         update={'initial_capacity': max(config.initial_capacity, n)}), descriptors.shape[1])
@@ -79,7 +80,7 @@ def load_cache(cls, directory, config: FeatureCacheConfig | None = None):
         cache._extra_bytes[:n] = meta['extra_bytes']
     cache._end = n
     cache._extra_total = int(cache._extra_bytes[:n].sum())
-    cache.stats = FeatureCacheStats(**json.loads(str(meta['stats'])))
+    cache.stats = cls.stats_class(**json.loads(str(meta['stats'])))
     cache.session = int(meta['session']) + 1
     # Poses of the old session are in another odometry frame: no keyframe test against them.
     cache._last_kept_pose = None
