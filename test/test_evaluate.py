@@ -578,7 +578,8 @@ def test_simulated_spec_and_errors(tmp_path, loop_kitti, capsys):
     metrics = json.loads((out / 'metrics.json').read_text())
     assert metrics['sequence']['scans'] == 14 and metrics['sequence']['queries'] == 2
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(summary['methods']) == {'ours_no_prior', 'ours_prior', 'histogram'}
+    assert set(summary['methods']) == {'ours_no_prior', 'ours_prior', 'ours_descriptor',
+                                       'ours_two_stage', 'histogram'}
     assert evaluate(['sim:x', '--out', out]) == 2
     assert evaluate(['sim:0:5', '--out', out, '--weights', weights, '--baselines',
                      'sift']) == 2
