@@ -216,6 +216,9 @@ def test_nodes_survive_fuzz_over_dds_and_keep_the_valid_stream(tmp_path, kitti_d
             fuzz.last = stamp
             spin_until(executor, lambda: len(odometry) >= k + 1, 120,
                        f'odometry {k} (have {len(odometry)})', detector)
+            # the pose graph has the detector's odometry of this scan before the fuzzer sends
+            # odometry stamped after it (else the valid message would arrive out of order)
+            spin_until(executor, lambda: caught_up(k), 120, 'the pose graph', detector)
             for name, process in (('detector', detector), ('pose_graph', graph)):
                 rss.setdefault(name, []).append(rss_mb(process))
             if k == len(order) - 1:
