@@ -62,10 +62,6 @@ class PairwiseConsistency:
         self._alive = np.append(self._alive, True)
         return int(agree.sum())
 
-    def discard(self, key):
-        """Take a loop out for good (e.g. its residual failed in the graph)."""
-        self._alive[self.keys.index(key)] = False
-
     def max_clique(self, keep=()) -> set:
         """
         Keys of a largest set of mutually consistent live loops.

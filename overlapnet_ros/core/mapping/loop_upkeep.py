@@ -87,7 +87,4 @@ class LoopUpkeep:
                 self._failed('the residual test', error, 'loops kept as they are')
                 return
             self.stats.loops_added -= 1
-            pruned = self._loops.pop(worst)
-            if self._pcm is not None:  # out for good: no clique brings it back
-                self._pcm.discard(next(k for k, v in self._vertices.items() if v is pruned))
-            self._reject(Rejection(pruned.record, 'residual', scores[worst]))
+            self._reject(Rejection(self._loops.pop(worst).record, 'residual', scores[worst]))
