@@ -33,6 +33,7 @@
   <exec_depend>python3-torch-pip</exec_depend>
   <exec_depend>python3-gtsam-pip</exec_depend>
   <exec_depend>python3-kiss-icp-pip</exec_depend>
+  <exec_depend>python3-small-gicp-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>ament_flake8</test_depend>

@@ -91,6 +91,7 @@ detector:
       keyframe_angle_deg: 10.0           # ... or turned 10 deg since the last cached one
     verification:                        # yaw-seeded ICP
       max_range_m: 100.0
+      backend: small_gicp                # small_gicp (VGICP) | kiss_icp (point-to-point)
       worker_process: true               # the ICP in a child process (frees the GIL)
       candidate_voxel_m: 0.75            # stored clouds: 1.5 x the finest stage voxel
       candidate_dtype: float16           # float16 | float32
@@ -98,9 +99,10 @@ detector:
       translation_search_m: 10.0
       translation_step_m: 1.0
       stage_voxels_m: [1.0, 0.5]
-      stage_max_correspondence_m: [3.0, 1.0]
-      stage_kernels: [1.0, 0.3]
-      max_iterations: 100
+      stage_max_correspondence_m: [3.0, 1.0]  # kiss_icp
+      stage_kernels: [1.0, 0.3]          # kiss_icp; the last also weighs eq. 13
+      max_iterations: 100                # per stage, kiss_icp
+      gicp_max_iterations: 30            # per stage, small_gicp
       convergence_criterion: 0.0001
       max_threads: 0
       inlier_distance_m: 0.5

@@ -17,9 +17,9 @@ def kitti(kitti_dir):
     return KittiSequence(kitti_dir)
 
 
-@pytest.fixture(scope='module')
-def verifier():
-    return Verifier(VerificationConfig())
+@pytest.fixture(scope='module', params=['small_gicp', 'kiss_icp'])
+def verifier(request):
+    return Verifier(VerificationConfig(backend=request.param))
 
 
 def _rotated_query(seq, yaw):
@@ -107,48 +107,58 @@ def test_stored_clouds_are_compact_and_idempotent(kitti, verifier):
 
 
 def _decision_pairs(kitti, kitti_dir):
-    """(name, query, candidate, seed yaw): true loops, borderline and wrong places."""
+    """(name, query, candidate, seed yaw, true pose or None): loops, borderline, wrong places."""
     other = {s: KittiSequence(kitti_dir.parent / s) for s in ('01', '02', '04', '05', '06',
                                                               '07', '08')}
     pairs = [(f'00 {q}-{c}', kitti[q], kitti[c],
-              float(relative_yaw_deg(kitti.poses[q], kitti.poses[c])))
+              float(relative_yaw_deg(kitti.poses[q], kitti.poses[c])),
+              relative_pose(kitti.poses[c], kitti.poses[q]))
              for q, c in ((3, 0), (9, 0), (9, 5), (8, 1))]
     query, pose_query = _rotated_query(kitti, 120)
     pairs.append(('00 9-0 turned', query, kitti[0],
-                  float(relative_yaw_deg(pose_query, kitti.poses[0]))))
-    for s in ('01', '02', '04'):  # frames 9 and 0, 9-14 m apart: fitness 0.4-0.7
+                  float(relative_yaw_deg(pose_query, kitti.poses[0])),
+                  relative_pose(kitti.poses[0], pose_query)))
+    for s in ('01', '02', '04'):  # frames 9 and 0, 8.9-13.6 m apart: fitness 0.4-0.7
         seq = other[s]
         pairs.append((f'{s} 9-0', seq[2], seq[0],
-                      float(relative_yaw_deg(seq.poses[2], seq.poses[0]))))
+                      float(relative_yaw_deg(seq.poses[2], seq.poses[0])),
+                      relative_pose(seq.poses[0], seq.poses[2])))
     mirrored = kitti[0].copy()
     mirrored[:, 1] *= -1.0
-    pairs.append(('mirrored', kitti[9], mirrored, 0.0))
+    pairs.append(('mirrored', kitti[9], mirrored, 0.0, None))
     for a, b in (('01', '02'), ('05', '06'), ('07', '08')):
-        pairs.append((f'{a} vs {b}', other[a][0], other[b][0], 0.0))
+        pairs.append((f'{a} vs {b}', other[a][0], other[b][0], 0.0, None))
     return pairs
 
 
-def test_stored_clouds_give_the_decisions_and_poses_of_full_resolution_ones(kitti, kitti_dir):
+@pytest.mark.parametrize('backend', ['small_gicp', 'kiss_icp'])
+def test_stored_clouds_give_the_decisions_and_poses_of_full_resolution_ones(kitti, kitti_dir,
+                                                                            backend):
     """Default stored clouds (0.75 m, float16) vs the full 0.25 m float32 ones, real scans."""
-    full = Verifier(VerificationConfig(candidate_voxel_m=0.25, candidate_dtype='float32'))
-    stored = Verifier()
+    full = Verifier(VerificationConfig(backend=backend, candidate_voxel_m=0.25,
+                                       candidate_dtype='float32'))
+    stored = Verifier(VerificationConfig(backend=backend))
     accepted = 0
-    for name, query, candidate, yaw in _decision_pairs(kitti, kitti_dir):
+    for name, query, candidate, yaw, truth in _decision_pairs(kitti, kitti_dir):
         big, small = full.prepare_scan(candidate), stored.prepare_scan(candidate)
         a, b = full.verify(query, big, yaw), stored.verify(query, small, yaw)
         t_diff = float(np.linalg.norm(a.pose[:3, 3] - b.pose[:3, 3]))
         r_diff = float(abs(yaw_deg(lie.inverse(a.pose) @ b.pose)))
-        print(f'{name:14s} full {big.nbytes / 1e3:3.0f} kB: {a.reason:8s} fitness '
+        print(f'{backend} {name:14s} full {big.nbytes / 1e3:3.0f} kB: {a.reason:8s} fitness '
               f'{a.fitness:.2f} | stored {small.nbytes / 1e3:2.0f} kB: {b.reason:8s} fitness '
               f'{b.fitness:.2f} | pose {1e2 * t_diff:.2f} cm, {r_diff:.3f} deg')
+        for result in (a, b):  # whatever is accepted is a true loop, and right
+            assert not result.accepted or (truth is not None
+                                           and _errors(truth, result.pose)[0] < 0.3), name
+        reach = stored.config.translation_search_m + stored.config.stage_max_correspondence_m[0]
+        if truth is not None and np.linalg.norm(truth[:2, 3]) > reach:
+            continue  # 02: 13.6 m apart, beyond the search + ICP's first step (13 m)
         assert a.accepted == b.accepted and a.reason == b.reason, name
         if a.accepted:
             accepted += 1
             assert t_diff < 0.03 and r_diff < 0.1, name
             assert abs(a.fitness - b.fitness) < 0.03 and abs(a.rmse - b.rmse) < 0.01, name
-    # the true loops but 02 (ICP slides 5 m off there, with the old verifier too); the rest
-    # are rejected by both
-    assert accepted == 7
+    assert accepted == 7  # every true loop within reach; no wrong place
 
 
 def test_module_level_verify_on_a_near_pair(kitti):

@@ -30,6 +30,10 @@ class VerificationConfig(BaseModel):
     model_config = ConfigDict(extra='forbid')
 
     max_range_m: float = Field(100.0, gt=0, description='points farther are ignored')
+    backend: Literal['kiss_icp', 'small_gicp'] = Field(
+        'small_gicp', description='the registration of each stage: kiss_icp (point-to-point, '
+        'Geman-McClure kernel, voxel-hash map) or small_gicp (VGICP: Gaussian voxels of each '
+        "stage's size)")
     worker_process: bool = Field(
         False, description='run the ICP in a child process, off the GIL of intake and '
         'odometry (the node does by default)')
@@ -50,8 +54,12 @@ class VerificationConfig(BaseModel):
         (1.0, 0.5), description='kiss-icp map voxel per stage, coarse to fine')
     stage_max_correspondence_m: tuple[float, ...] = Field((3.0, 1.0))
     stage_kernels: tuple[float, ...] = Field(
-        (1.0, 0.3), description="Geman-McClure scale per stage (kiss-icp's 'kernel')")
-    max_iterations: int = Field(100, gt=0, description='per stage')
+        (1.0, 0.3), description="Geman-McClure scale per stage (kiss-icp's 'kernel'; the "
+        'last one also weighs the eq. 13 covariance)')
+    max_iterations: int = Field(100, gt=0, description='per stage (kiss_icp)')
+    gicp_max_iterations: int = Field(
+        30, gt=0, description='per stage (small_gicp; it converges in 5-15 on true loops, '
+        'the cap bounds the time spent on a false candidate)')
     convergence_criterion: float = Field(1e-4, gt=0)
     max_threads: int = Field(0, ge=0, description='0: all cores')
     inlier_distance_m: float = Field(0.5, gt=0, description='a query point within it is an inlier')
@@ -201,7 +209,9 @@ class Verifier:
         return best
 
     def _icp(self, source, target, guess):
-        """Register ``source`` points to a map of ``target``, coarse to fine: (4, 4)."""
+        """Register ``source`` points to ``target``, coarse to fine: (4, 4)."""
+        if self.config.backend == 'small_gicp':
+            return self._gicp(source, target, guess)
         from kiss_icp.mapping import VoxelHashMap
         from kiss_icp.voxelization import voxel_down_sample
         c = self.config
@@ -213,6 +223,29 @@ class Verifier:
             moving = voxel_down_sample(source, 1.5 * voxel)
             pose = self._registration.align_points_to_map(moving, voxel_map, pose, max_corr,
                                                           kernel)
+        return pose
+
+    def _gicp(self, source, target, guess):
+        """
+        Run the stages with small_gicp's VGICP.
+
+        The target's point covariances (10 neighbours) go into Gaussian voxels of each
+        stage's size; the source's points are taken at 1.5 x the finest stage voxel.
+        """
+        import small_gicp
+        c = self.config
+        threads = c.max_threads or _cores()
+        target_cloud, _ = small_gicp.preprocess_points(
+            target, downsampling_resolution=c.query_voxel_m, num_threads=threads)
+        source_cloud, _ = small_gicp.preprocess_points(
+            source, downsampling_resolution=1.5 * c.stage_voxels_m[-1], num_threads=threads)
+        pose = guess
+        for voxel in c.stage_voxels_m:
+            voxel_map = small_gicp.GaussianVoxelMap(voxel)
+            voxel_map.insert(target_cloud)
+            pose = small_gicp.align(voxel_map, source_cloud, init_T_target_source=pose,
+                                    num_threads=threads,
+                                    max_iterations=c.gicp_max_iterations).T_target_source
         return pose
 
     def _score(self, source, target, moving, start):
@@ -275,6 +308,12 @@ class ProcessVerifier(Verifier):
     def close(self):
         """Stop the child (idempotent)."""
         self._remote.close()
+
+
+def _cores() -> int:
+    """Cores this process may run on."""
+    import os
+    return len(os.sched_getaffinity(0))
 
 
 def make_verifier(config: VerificationConfig | None = None) -> Verifier:
