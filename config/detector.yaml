@@ -20,6 +20,8 @@ detector:
     # search thread takes tracked scans from a bounded queue and may shed load
     odometry_queue_size: 100             # embedded scans waiting for the odometry
     queue_size: 5                        # tracked scans waiting for the search
+    search_yield_backlog: 30             # the search skips a scan while this many wait for
+                                         # the odometry (0: never)
     drop_policy: drop_oldest             # drop_oldest | drop_newest (counted on /diagnostics)
     odometry_wait_s: 0.5                 # topic source: wait this long for odometry at a scan
     min_points: 100                      # clouds with fewer valid points are skipped
@@ -62,13 +64,14 @@ detector:
         deskew: false                    # uses the cloud's per-point time field
         max_iterations: 500
         convergence_criterion: 0.0001
-        max_threads: 0
+        max_threads: 0                   # 0: all cores
         initial_threshold_m: 2.0
         min_motion_m: 0.1
         max_speed_mps: 60.0              # a registration implying more is rejected ...
         max_turn_rate_dps: 360.0         # ... or more turn rate ...
         min_inlier_fraction: 0.5         # ... or fewer points within sigma of the map
         reset_after: 10                  # rejections in a row that start a new map
+        map_tree_every: 5                # k-d tree of the map for eq. 13: rebuilt every 5 scans
         worker_process: true             # KISS-ICP in a child process (frees the GIL)
       topic:                             # odometry_source: topic
         stamp_tolerance_s: 0.05
@@ -93,6 +96,7 @@ detector:
       max_range_m: 100.0
       backend: small_gicp                # small_gicp (VGICP) | kiss_icp (point-to-point)
       worker_process: true               # the ICP in a child process (frees the GIL)
+      process_niceness: 5                # ... that yields the CPU to odometry and intake
       candidate_voxel_m: 0.75            # stored clouds: 1.5 x the finest stage voxel
       candidate_dtype: float16           # float16 | float32
       query_voxel_m: 0.25
@@ -104,7 +108,7 @@ detector:
       max_iterations: 100                # per stage, kiss_icp
       gicp_max_iterations: 30            # per stage, small_gicp
       convergence_criterion: 0.0001
-      max_threads: 0
+      max_threads: 0                     # 0: all cores
       inlier_distance_m: 0.5
       min_fitness: 0.5
       max_rmse_m: 0.25

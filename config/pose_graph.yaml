@@ -55,4 +55,4 @@ pose_graph:
       rotation_rad_per_sqrt_rad: 0.01      # c, rad per sqrt(rad)
     prior_sigmas: [0.001, 0.001, 0.001, 0.0001, 0.0001, 0.0001]
     min_sigma: 0.0001                      # floor on every factor's sigmas (m, rad)
-    relinearize_threshold: 0.01
+    relinearize_threshold: 0.1

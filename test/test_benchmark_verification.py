@@ -43,7 +43,7 @@ def _simulated_pairs(seed=3, n_each=40):
 
 
 def _kitti_pairs(kitti_dir):
-    """The real pairs of test_verification, with GT overlap 1 for loops, 0 for wrong places."""
+    """Yield the real pairs of test_verification: GT overlap 1 for loops, 0 for wrong places."""
     from test_verification import _decision_pairs
     for _, query, candidate, yaw, truth in _decision_pairs(KittiSequence(kitti_dir), kitti_dir):
         yield query, candidate, yaw, truth, 0.0 if truth is None else 1.0

@@ -490,6 +490,7 @@ def check_simulated_loop(ros, tmp_path, weights, *params):
     process = start_node(log_path, f'weights:={weights}', 'odometry_source:=topic',
                          'cloud_reliability:=reliable',
                          'exclude_recent:=10', 'max_candidates:=5', 'queue_size:=100',
+                         'search_yield_backlog:=0',  # every scan searched, however slow
                          'diagnostics_period_s:=0.2', *params)
     try:
         io = Listener(node)

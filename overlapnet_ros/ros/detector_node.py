@@ -77,7 +77,8 @@ class DetectorNode(Node):
         self.counts = dict.fromkeys(REFUSED + ('received', 'loops_published', 'markers'), 0)
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
-                        ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify')}
+                        ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify',
+                         'loop')}
         self.frame_id, self.cloud_frame = s.frame_id, None
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.loop_pub = self.create_publisher(Float64MultiArray, s.loop_topic, reliable)
@@ -94,8 +95,10 @@ class DetectorNode(Node):
             # Wait for odometry at the scan's stamp, once the stream has started at all.
             ready = self._odometry_covers
         # Two threads: odometry + cache on every scan in order; the search may shed load.
+        # The odometry first: while search_yield_backlog scans wait for it, skip searches.
         self.worker = QueueWorker(self._search, s.queue_size, s.drop_policy,
-                                  on_error=self._on_search_error, name='loop_search')
+                                  on_error=self._on_search_error, name='loop_search',
+                                  skip=lambda: 0 < s.search_yield_backlog <= len(self.tracker))
         self.tracker = QueueWorker(self._track, s.odometry_queue_size, 'drop_newest', ready,
                                    s.odometry_wait_s, self._on_track_error, 'odometry')
         self.create_subscription(PointCloud2, s.cloud_topic, self._on_cloud,
@@ -212,6 +215,7 @@ class DetectorNode(Node):
             return
         self.loop_pub.publish(loop_closure_to_message(loop))
         self.counts['loops_published'] += 1
+        self.latency['loop'].add(1e3 * (time.perf_counter() - item.received))  # cloud to loop
         if self.lio_pub is not None:
             self.lio_pub.publish(lio_sam_message(loop.t_query, loop.t_match))
         self.get_logger().info(
@@ -241,7 +245,9 @@ class DetectorNode(Node):
                   'scans_dropped_odometry': self.tracker.dropped,
                   'odometry_errors': self.tracker.errors,
                   'odometry_queue_length': len(self.tracker),
-                  'scans_dropped_load': w.dropped, 'scans_searched': w.processed,
+                  'scans_dropped_load': w.dropped + w.skipped,
+                  'scans_yielded_to_odometry': w.skipped,  # of those
+                  'scans_searched': w.processed,
                   'scans_missed_upstream': self.gaps.missed,
                   'search_errors': w.errors, 'queue_length': len(w),
                   'queue_size': self.settings.queue_size, 'cache_entries': len(d.cache),

@@ -11,11 +11,14 @@ a RuntimeError carrying its message, and the child goes on.
 
 import importlib
 import multiprocessing
+import os
 
 
-def _serve(connection, factory: str, args: tuple):
+def _serve(connection, factory: str, args: tuple, niceness: int = 0):
     """Child: build ``factory(*args)``, then answer (method, args) requests until None."""
     try:
+        if niceness:
+            os.nice(niceness)
         module, name = factory.split(':')
         target = getattr(importlib.import_module(module), name)(*args)
         connection.send(('ready', None))
@@ -40,12 +43,13 @@ class Remote:
     """``factory(*args)`` ('module:callable') built in a child process; ``call`` its methods."""
 
     def __init__(self, factory: str, args: tuple = (), name: str = 'remote',
-                 start_timeout_s: float = 60.0):
+                 start_timeout_s: float = 60.0, niceness: int = 0):
+        """niceness: added to the child's (os.nice): it then yields the CPU to the rest."""
         self.name = name
         context = multiprocessing.get_context('spawn')
         self._connection, child = context.Pipe()
         self._process = context.Process(target=_serve, name=name, daemon=True,
-                                        args=(child, factory, args))
+                                        args=(child, factory, args, niceness))
         self._process.start()
         child.close()
         if not self._connection.poll(start_timeout_s):

@@ -37,6 +37,9 @@ class VerificationConfig(BaseModel):
     worker_process: bool = Field(
         False, description='run the ICP in a child process, off the GIL of intake and '
         'odometry (the node does by default)')
+    process_niceness: int = Field(
+        5, ge=0, le=19, description="added to the child process's niceness: on a busy "
+        'machine the odometry and intake get the CPU first, the verification what is left')
     candidate_voxel_m: float = Field(
         0.75, gt=0, description='voxel of the stored candidate points (prepare_scan); up to '
         '1.5 x the finest stage voxel the result is that of the full scan')
@@ -61,7 +64,7 @@ class VerificationConfig(BaseModel):
         30, gt=0, description='per stage (small_gicp; it converges in 5-15 on true loops, '
         'the cap bounds the time spent on a false candidate)')
     convergence_criterion: float = Field(1e-4, gt=0)
-    max_threads: int = Field(0, ge=0, description='0: all cores')
+    max_threads: int = Field(0, ge=0, description='threads of the registration; 0: all cores')
     inlier_distance_m: float = Field(0.5, gt=0, description='a query point within it is an inlier')
     min_fitness: float = Field(0.5, ge=0, le=1, description='accept: inlier fraction at least')
     max_rmse_m: float = Field(0.25, gt=0, description='accept: inlier RMSE at most')
@@ -296,7 +299,8 @@ class ProcessVerifier(Verifier):
     def __init__(self, config: VerificationConfig | None = None):
         super().__init__(config)
         self._remote = Remote('overlapnet_ros.core.detection.verification:Verifier',
-                              (self.config,), name='verification process')
+                              (self.config,), name='verification process',
+                              niceness=self.config.process_niceness)
 
     def verify(self, query_points: np.ndarray, candidate_points: np.ndarray,
                yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None) -> Verification:

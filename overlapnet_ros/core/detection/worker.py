@@ -20,24 +20,26 @@ class QueueWorker:
 
     ``submit`` never blocks: on a full queue it drops the oldest waiting item (or refuses the
     new one with 'drop_newest') and counts it in ``dropped``. ``ready(item)``, if given, is
-    polled up to ``wait_s`` before an item is processed. Exceptions are counted in
-    ``errors`` and passed to ``on_error``; the thread keeps going. ``processed`` counts the
-    items that ran without error.
+    polled up to ``wait_s`` before an item is processed. ``skip()``, if given, is asked
+    before each item: True drops it unprocessed, counted in ``skipped`` (another stage needs
+    the CPU more). Exceptions are counted in ``errors`` and passed to ``on_error``; the
+    thread keeps going. ``processed`` counts the items that ran without error.
     """
 
     def __init__(self, process, queue_size: int, drop_policy: str = 'drop_oldest',
-                 ready=None, wait_s: float = 0.0, on_error=None, name: str = 'queue_worker'):
+                 ready=None, wait_s: float = 0.0, on_error=None, name: str = 'queue_worker',
+                 skip=None):
         if queue_size < 1:
             raise ValueError(f'queue_size must be >= 1, got {queue_size}')
         if drop_policy not in DROP_POLICIES:
             raise ValueError(f"drop_policy must be one of {', '.join(DROP_POLICIES)}, "
                              f'got {drop_policy!r}')
-        self._process, self._ready, self._wait_s = process, ready, wait_s
+        self._process, self._ready, self._wait_s, self._skip = process, ready, wait_s, skip
         self._on_error = on_error or (lambda error: None)
         self._queue, self._size, self._policy = deque(), queue_size, drop_policy
         self._condition = threading.Condition()
         self._stopping = self._busy = False
-        self.dropped = self.processed = self.errors = 0
+        self.dropped = self.processed = self.errors = self.skipped = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -90,6 +92,9 @@ class QueueWorker:
                    and time.monotonic() < deadline):
                 time.sleep(0.005)
             try:
+                if self._skip is not None and self._skip():
+                    self.skipped += 1
+                    continue
                 self._process(item)
                 self.processed += 1
             except Exception as error:  # one bad item must not end the thread

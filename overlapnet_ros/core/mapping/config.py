@@ -43,7 +43,8 @@ class PoseGraphConfig(BaseModel):
     outlier_quantile: float = Field(
         0.999, gt=0, lt=1, description='chi-square (6 dof) quantile for both loop tests')
     relinearize_threshold: float = Field(
-        0.01, gt=0, description='iSAM2 relinearises a variable whose update exceeds this')
+        0.1, gt=0, description='iSAM2 relinearises a variable whose update exceeds this '
+        "(GTSAM's default; 0.01 made the step after a loop 55 ms at 5,000 nodes, not 24)")
     max_pending_loops: int = Field(
         1000, gt=0, description='loops waiting for their odometry; oldest dropped beyond')
 

@@ -28,7 +28,9 @@ class InternalOdometryConfig(BaseModel):
     deskew: bool = Field(False, description='needs per-point times (0-1) passed to update()')
     max_iterations: int = Field(500, gt=0)
     convergence_criterion: float = Field(1e-4, gt=0)
-    max_threads: int = Field(0, ge=0, description='0: all cores')
+    max_threads: int = Field(
+        0, ge=0, description='threads of the registration; 0: all cores (on 2 busy cores, 1 '
+        'thread made it slower than 10 Hz)')
     initial_threshold_m: float = Field(2.0, gt=0)
     min_motion_m: float = Field(0.1, ge=0)
     max_speed_mps: float = Field(
@@ -43,6 +45,9 @@ class InternalOdometryConfig(BaseModel):
         10, ge=1, description='this many rejected scans in a row (1 s at 10 Hz: kidnapped, '
         'or a bag started over) start a new map at the last good pose, with a large step '
         'covariance')
+    map_tree_every: int = Field(
+        5, ge=1, description='rebuild the k-d tree of the map (final correspondences: eq. 13 '
+        'and the inlier fraction) every this many scans; 1: every scan')
     worker_process: bool = Field(
         False, description='run KISS-ICP in a child process, off the GIL of intake and search '
         '(the node does by default)')

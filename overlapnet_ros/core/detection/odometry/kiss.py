@@ -24,8 +24,9 @@ class KissOdometry:
 
     The registration loop is KISS-ICP's own (deskew, double voxelisation, adaptive
     threshold, point-to-point ICP with a Geman-McClure kernel against the local voxel map);
-    after ICP, the registered points are matched to the map as it was during ICP (a k-d tree
-    of its points, ~15 ms for 100 k points) to get the final correspondences.
+    after ICP, the registered points are matched to the map (a k-d tree of its points, ~12 ms
+    for 100 k points, so rebuilt every few scans: ``map_tree_every``) to get the final
+    correspondences.
     """
 
     def __init__(self, config: OdometryConfig | None = None):
@@ -62,6 +63,7 @@ class KissOdometry:
         from kiss_icp.threshold import get_threshold_estimator
         self._map = get_voxel_hash_map(self.kiss_config)
         self._threshold = get_threshold_estimator(self.kiss_config)
+        self._tree, self._tree_age = None, 0  # of the map's points: eq. 13, inlier fraction
 
     def update(self, points_xyz: np.ndarray, stamp: float,
                point_times: np.ndarray | None = None) -> OdometryEstimate:
@@ -74,7 +76,6 @@ class KissOdometry:
         (noise, a cloud from elsewhere) returns OdometryRejected and changes nothing; the
         ``reset_after``-th such scan in a row starts a new map at the last good pose instead.
         """
-        from scipy.spatial import cKDTree
         from kiss_icp.voxelization import voxel_down_sample
         points = np.ascontiguousarray(np.asarray(points_xyz)[:, :3], dtype=np.float64)
         times = np.zeros(len(points)) if point_times is None else np.asarray(point_times, float)
@@ -91,8 +92,7 @@ class KissOdometry:
             pose = self._registration.align_points_to_map(
                 points=source, voxel_map=self._map, initial_guess=guess,
                 max_correspondance_distance=3.0 * sigma, kernel=sigma)
-            map_points = self._map.point_cloud()
-            tree = cKDTree(map_points, leafsize=32, balanced_tree=False, compact_nodes=False)
+            map_points, tree = self._map_tree()
             moved = source @ pose[:3, :3].T + pose[:3, 3]
             dist, index = tree.query(moved, distance_upper_bound=3.0 * sigma)
             ok = np.isfinite(dist)
@@ -116,6 +116,22 @@ class KissOdometry:
         self._cumulative = chain_increment(self._cumulative, pose, increment_cov)
         return OdometryEstimate(float(stamp), pose, increment, increment_cov,
                                 self._cumulative.copy())
+
+    def _map_tree(self):
+        """
+        Return the map's points and their k-d tree, rebuilt every ``map_tree_every`` scans.
+
+        In between, the last one: the map as it was up to that many scans ago, which covers
+        all of a scan but its newest edge (the tree is 12 ms of a 50-60 ms registration).
+        """
+        from scipy.spatial import cKDTree
+        if self._tree is None or self._tree_age >= self.config.internal.map_tree_every:
+            points = self._map.point_cloud()
+            self._tree = (points, cKDTree(points, leafsize=32, balanced_tree=False,
+                                          compact_nodes=False))
+            self._tree_age = 0
+        self._tree_age += 1
+        return self._tree
 
     def _predicted_motion(self, stamp: float) -> np.ndarray:
         """
