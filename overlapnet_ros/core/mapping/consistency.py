@@ -36,20 +36,19 @@ class PairwiseConsistency:
         self._measured = np.zeros((0, 4, 4))
         self._cov = np.zeros((0, 6, 6))  # tangent covariance of each measured pose
         self._edges = np.zeros((0, 0), bool)
-        self._alive = np.zeros(0, bool)
 
     def __len__(self) -> int:
-        """Return the number of live vertices."""
-        return int(self._alive.sum())
+        """Return the number of vertices."""
+        return len(self.keys)
 
     def add(self, key, match: int, query: int, measured: np.ndarray, cov: np.ndarray,
             nodes) -> int:
         """
-        Add a loop; returns how many live loops it agrees with.
+        Add a loop; returns how many loops it agrees with.
 
         nodes: the pose graph's OdometryNodes (odometry poses and chain covariances).
         """
-        agree = self._consistent(match, query, measured, cov, nodes) & self._alive
+        agree = self._consistent(match, query, measured, cov, nodes)
         n = len(self.keys)
         edges = np.zeros((n + 1, n + 1), bool)
         edges[:n, :n], edges[n, :n], edges[:n, n] = self._edges, agree, agree
@@ -59,22 +58,20 @@ class PairwiseConsistency:
         self._query = np.append(self._query, query)
         self._measured = np.concatenate([self._measured, measured[None]])
         self._cov = np.concatenate([self._cov, cov[None]])
-        self._alive = np.append(self._alive, True)
         return int(agree.sum())
 
     def max_clique(self, keep=()) -> set:
         """
-        Keys of a largest set of mutually consistent live loops.
+        Keys of a largest set of mutually consistent loops.
 
         keep: keys of a clique in use; it is extended and kept unless a strictly larger
         clique is found, so that equal alternatives do not make the graph flip.
         """
-        alive = np.flatnonzero(self._alive)
-        if not len(alive):
+        if not self.keys:
             return set()
-        index = {self.keys[v]: i for i, v in enumerate(alive)}
+        index = {key: i for i, key in enumerate(self.keys)}
         kept = [index[k] for k in keep if k in index]
-        edges = self._edges[np.ix_(alive, alive)]
+        edges = self._edges
         degree = edges.sum(1)
         best = self._grow(edges, kept)
         covered = set()  # members of cliques grown from a seed: growing from them repeats
@@ -87,7 +84,7 @@ class PairwiseConsistency:
             covered.update(clique)
             if len(clique) > len(best):
                 best = clique
-        return {self.keys[alive[i]] for i in best}
+        return {self.keys[i] for i in best}
 
     @staticmethod
     def _grow(edges: np.ndarray, clique: list) -> list:
