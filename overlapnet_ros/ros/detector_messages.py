@@ -163,6 +163,14 @@ def detector_diagnostics(name: str, stamp, values: dict, refused: tuple) -> Diag
     return msg
 
 
+def deskew_times(times, odometry) -> np.ndarray | None:
+    """Per-point times scaled to [0, 1] when the odometry (OdometryConfig) deskews, else None."""
+    span = float(np.ptp(times)) if times is not None and len(times) else 0.0
+    if span <= 0 or odometry.source != 'internal' or not odometry.internal.deskew:
+        return None
+    return (times - times.min()) / span
+
+
 def header_problem(msg, stream_frame: str | None, max_points: int):
     """
     Return (kind, reason) for a cloud to skip unread, else None.

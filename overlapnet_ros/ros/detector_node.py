@@ -27,7 +27,7 @@ from overlapnet_ros.core.detection.scans import EmbeddedScan, TrackedScan
 from overlapnet_ros.core.detection.worker import QueueWorker
 from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
 from overlapnet_ros.core.network.checkpoint import default_weights_path
-from overlapnet_ros.ros.detector_messages import (cloud_qos, detector_diagnostics,
+from overlapnet_ros.ros.detector_messages import (cloud_qos, deskew_times, detector_diagnostics,
                                                   header_problem, LatencyWindow,
                                                   lio_sam_message, loop_marker,
                                                   odometry_message, StampGaps)
@@ -126,7 +126,8 @@ class DetectorNode(Node):
                            f'min_points {self.settings.min_points}')
                 return
             scan = self.detector.embed(cloud.points, stamp_to_seconds(msg.header.stamp),
-                                       self._point_times(cloud.times))
+                                       deskew_times(cloud.times,
+                                                    self.detector.config.odometry))
         except ValueError as error:  # ScanRefused: a stamp out of order or far ahead
             self._skip(getattr(error, 'kind', 'malformed'), str(error))
             return
@@ -171,14 +172,6 @@ class DetectorNode(Node):
     def _on_track_error(self, error: Exception):
         self.get_logger().error(f'odometry failed ({self.tracker.errors} so far): '
                                 f'{type(error).__name__}: {error}')
-
-    def _point_times(self, times):
-        """Per-point times scaled to [0, 1] when the odometry deskews, else None."""
-        odometry = self.detector.config.odometry
-        span = float(np.ptp(times)) if times is not None and len(times) else 0.0
-        if span <= 0 or odometry.source != 'internal' or not odometry.internal.deskew:
-            return None
-        return (times - times.min()) / span
 
     def _skip(self, kind: str, reason: str):
         self.counts[kind] += 1

@@ -1,16 +1,15 @@
 """
-Geometric verification of a loop candidate: yaw-seeded ICP (kiss-icp) with a fitness test.
+Geometric verification of a loop candidate: yaw-seeded registration with a fitness test.
 
 The query and candidate scans are registered starting from the predicted yaw. The candidate
 is a stored cloud (``prepare_scan``: coarse voxels, float16), so it is the side ICP samples
 sparsely: its points move, the live query scan (dense) is the map and the reference of the
 score; a stored cloud as fine as the finest points ICP samples from it (1.5 x the finest
-stage voxel) gives the result the full scan gives. Loop pairs can be metres apart along a
-road, where point-to-point ICP from a zero translation slides too slowly (or not at all), so
-a coarse search of x-y translations at the seeded yaw (voxel-occupancy agreement on a grid)
-comes first; then kiss-icp registrations from coarse to fine voxels. The result is accepted
-when the inlier fraction (fitness) and the inlier RMSE pass; its covariance comes from the
-final correspondences (eq. 13, covariance.py).
+stage voxel) gives the result the full scan gives. The stages (registration.py): an x-y
+translation search at the seeded yaw, then small_gicp's VGICP (default) or kiss-icp from
+coarse to fine voxels. The result is accepted when the inlier fraction (fitness) and the
+inlier RMSE pass; its covariance comes from the final correspondences (eq. 13,
+covariance.py).
 """
 
 from dataclasses import dataclass, field
@@ -18,6 +17,8 @@ import time
 from typing import Literal
 
 import numpy as np
+from overlapnet_ros.core.detection.registration import (kiss_icp_stages, small_gicp_stages,
+                                                        translation_search)
 from overlapnet_ros.core.detection.remote import Remote
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
@@ -177,79 +178,15 @@ class Verifier:
         # The stored candidate moves onto the live query: candidate in the query's frame.
         moving = lie.inverse(guess)
         if c.translation_search_m > 0:
-            moving = self._translation_search(candidate, query, moving)
+            moving = translation_search(candidate, query, moving, c)
         moving = self._icp(candidate, query, moving)
         return self._score(candidate, query, moving, start)
-
-    def _translation_search(self, source, target, guess):
-        """Best x-y shift of source on the grid by occupancy agreement with the target."""
-        from kiss_icp.voxelization import voxel_down_sample
-        c = self.config
-        cell = c.translation_step_m
-        # A dense boolean occupancy grid of the target: look-ups are plain indexing.
-        lo = np.floor(target.min(0) / cell).astype(np.int64)
-        target_idx = np.floor(target / cell).astype(np.int64) - lo
-        dims = target_idx.max(0) + 1
-        occupied = np.zeros(dims, dtype=bool)
-        occupied[tuple(target_idx.T)] = True
-        # Coarse source points, about one per two cells, keep the look-ups at ~1e5.
-        source = voxel_down_sample(source, 2.0 * cell) @ guess[:3, :3].T + guess[:3, 3]
-        steps = int(np.floor(c.translation_search_m / cell))
-        offsets = np.arange(-steps, steps + 1)
-        src_idx = np.floor(source / cell).astype(np.int64) - lo  # (n, 3)
-        # Shifting by whole cells shifts the indices: (S, S, n) x and y indices.
-        ix, iy, iz = np.broadcast_arrays(src_idx[None, None, :, 0] + offsets[:, None, None],
-                                         src_idx[None, None, :, 1] + offsets[None, :, None],
-                                         src_idx[None, None, :, 2])
-        inside = ((ix >= 0) & (ix < dims[0]) & (iy >= 0) & (iy < dims[1])
-                  & (iz >= 0) & (iz < dims[2]))
-        flat = np.ravel_multi_index((ix, iy, iz), dims, mode='clip')
-        hits = occupied.ravel()[flat] & inside
-        score = hits.sum(-1)
-        bx, by = np.unravel_index(int(score.argmax()), score.shape)
-        best = guess.copy()
-        best[:2, 3] += cell * np.array([offsets[bx], offsets[by]], dtype=np.float64)
-        return best
 
     def _icp(self, source, target, guess):
         """Register ``source`` points to ``target``, coarse to fine: (4, 4)."""
         if self.config.backend == 'small_gicp':
-            return self._gicp(source, target, guess)
-        from kiss_icp.mapping import VoxelHashMap
-        from kiss_icp.voxelization import voxel_down_sample
-        c = self.config
-        pose = guess
-        for voxel, max_corr, kernel in zip(c.stage_voxels_m, c.stage_max_correspondence_m,
-                                           c.stage_kernels):
-            voxel_map = VoxelHashMap(voxel, c.max_range_m * 2.0, 20)
-            voxel_map.add_points(voxel_down_sample(target, 0.5 * voxel))
-            moving = voxel_down_sample(source, 1.5 * voxel)
-            pose = self._registration.align_points_to_map(moving, voxel_map, pose, max_corr,
-                                                          kernel)
-        return pose
-
-    def _gicp(self, source, target, guess):
-        """
-        Run the stages with small_gicp's VGICP.
-
-        The target's point covariances (10 neighbours) go into Gaussian voxels of each
-        stage's size; the source's points are taken at 1.5 x the finest stage voxel.
-        """
-        import small_gicp
-        c = self.config
-        threads = c.max_threads or _cores()
-        target_cloud, _ = small_gicp.preprocess_points(
-            target, downsampling_resolution=c.query_voxel_m, num_threads=threads)
-        source_cloud, _ = small_gicp.preprocess_points(
-            source, downsampling_resolution=1.5 * c.stage_voxels_m[-1], num_threads=threads)
-        pose = guess
-        for voxel in c.stage_voxels_m:
-            voxel_map = small_gicp.GaussianVoxelMap(voxel)
-            voxel_map.insert(target_cloud)
-            pose = small_gicp.align(voxel_map, source_cloud, init_T_target_source=pose,
-                                    num_threads=threads,
-                                    max_iterations=c.gicp_max_iterations).T_target_source
-        return pose
+            return small_gicp_stages(source, target, guess, self.config)
+        return kiss_icp_stages(self._registration, source, target, guess, self.config)
 
     def _score(self, source, target, moving, start):
         """Fitness, RMSE and covariance of ``moving`` (source in the target's frame)."""
@@ -312,12 +249,6 @@ class ProcessVerifier(Verifier):
     def close(self):
         """Stop the child (idempotent)."""
         self._remote.close()
-
-
-def _cores() -> int:
-    """Cores this process may run on."""
-    import os
-    return len(os.sched_getaffinity(0))
 
 
 def make_verifier(config: VerificationConfig | None = None) -> Verifier:
