@@ -86,6 +86,20 @@ def test_drop_newest_keeps_the_oldest_and_counts_every_refusal():
     assert worker.stop() == 0
 
 
+def test_thin_spreads_the_drops_so_that_no_two_neighbours_are_lost():
+    """The odometry's queue: a burst into a full queue loses single items, never a run."""
+    held = Held()
+    worker = QueueWorker(held, queue_size=10, drop_policy='thin')
+    holding(worker, held, 0)
+    accepted = [worker.submit(k) for k in range(1, 16)]  # 15 into a queue of 10
+    assert accepted == [True] * 10 + [False] * 5 and worker.dropped == 5
+    held.gate.set()
+    wait_for(worker.idle)
+    assert held.done[:2] == [0, 1] and held.done[-1] == 15  # oldest and newest kept
+    assert len(held.done) == 11
+    assert max(b - a for a, b in zip(held.done, held.done[1:])) == 2  # gaps of one item
+
+
 def test_an_error_is_counted_and_reported_and_the_thread_goes_on():
     held, errors = Held(), []
     held.gate.set()

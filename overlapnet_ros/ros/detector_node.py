@@ -3,10 +3,11 @@ ROS 2 node ``detector``: PointCloud2 -> OverlapNet loop closures on ``/loop_clos
 
 A thin shell around ``overlapnet_ros.core.detection.detector.LoopDetector``: it converts
 messages and wires parameters, nothing else. The cloud callback does the intake (decode +
-range images + leg embedding) and hands the scan to the search thread
-(``core.detection.worker.QueueWorker``: a bounded queue that drops the oldest waiting scan
-when full, or the newest with ``drop_policy: drop_newest``, and counts it); the search runs
-in scan order and publishes. A malformed cloud is logged, counted and skipped. On
+range images + leg embedding); the odometry thread tracks every scan in order (its queue,
+if ever full, thins the waiting scans evenly); the search thread takes tracked scans from a
+bounded queue (``core.detection.worker.QueueWorker``: drops the oldest waiting, or the
+newest, and skips scans while the odometry has a backlog; all counted). A malformed cloud
+is logged, counted and skipped. On
 SIGINT/SIGTERM the search thread stops and, with ``persistence_dir``, the feature cache is
 written so that a restart resumes. The parameters (``ros.detector_parameters``) are
 declared from the config models by ``ros.parameters``.
@@ -99,7 +100,7 @@ class DetectorNode(Node):
         self.worker = QueueWorker(self._search, s.queue_size, s.drop_policy,
                                   on_error=self._on_search_error, name='loop_search',
                                   skip=lambda: 0 < s.search_yield_backlog <= len(self.tracker))
-        self.tracker = QueueWorker(self._track, s.odometry_queue_size, 'drop_newest', ready,
+        self.tracker = QueueWorker(self._track, s.odometry_queue_size, 'thin', ready,
                                    s.odometry_wait_s, self._on_track_error, 'odometry')
         self.create_subscription(PointCloud2, s.cloud_topic, self._on_cloud,
                                  cloud_qos(s.cloud_reliability, s.cloud_depth))

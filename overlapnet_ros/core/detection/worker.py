@@ -11,7 +11,7 @@ from collections import deque
 import threading
 import time
 
-DROP_POLICIES = ('drop_oldest', 'drop_newest')
+DROP_POLICIES = ('drop_oldest', 'drop_newest', 'thin')
 
 
 class QueueWorker:
@@ -19,7 +19,8 @@ class QueueWorker:
     A thread that runs ``process(item)`` on queued items in order, from a bounded queue.
 
     ``submit`` never blocks: on a full queue it drops the oldest waiting item (or refuses the
-    new one with 'drop_newest') and counts it in ``dropped``. ``ready(item)``, if given, is
+    new one with 'drop_newest', or with 'thin' the waiting item whose loss leaves the
+    smallest gap, so that what is lost is spread evenly) and counts it in ``dropped``. ``ready(item)``, if given, is
     polled up to ``wait_s`` before an item is processed. ``skip()``, if given, is asked
     before each item: True drops it unprocessed, counted in ``skipped`` (another stage needs
     the CPU more). Exceptions are counted in ``errors`` and passed to ``on_error``; the
@@ -37,6 +38,7 @@ class QueueWorker:
         self._process, self._ready, self._wait_s, self._skip = process, ready, wait_s, skip
         self._on_error = on_error or (lambda error: None)
         self._queue, self._size, self._policy = deque(), queue_size, drop_policy
+        self._submitted = 0  # a number per item, in order: where 'thin' loses least
         self._condition = threading.Condition()
         self._stopping = self._busy = False
         self.dropped = self.processed = self.errors = self.skipped = 0
@@ -55,10 +57,20 @@ class QueueWorker:
                 self.dropped += 1
                 if self._policy == 'drop_newest':
                     return False
-                self._queue.popleft()
-            self._queue.append(item)
+                if self._policy == 'thin' and len(self._queue) > 2:
+                    del self._queue[self._thinnest()]
+                else:
+                    self._queue.popleft()
+            self._submitted += 1
+            self._queue.append((self._submitted, item))
             self._condition.notify()
         return not full
+
+    def _thinnest(self) -> int:
+        """Index of the waiting item (not the oldest or newest) whose loss leaves the least gap."""
+        numbers = [number for number, _ in self._queue]
+        gaps = [numbers[i + 1] - numbers[i - 1] for i in range(1, len(numbers) - 1)]
+        return 1 + gaps.index(min(gaps))
 
     def idle(self) -> bool:
         """Whether nothing is queued or being processed."""
@@ -86,7 +98,7 @@ class QueueWorker:
                     self._condition.wait()
                 if self._stopping:
                     return
-                item, self._busy = self._queue.popleft(), True
+                (_, item), self._busy = self._queue.popleft(), True
             deadline = time.monotonic() + self._wait_s
             while (self._ready is not None and not self._ready(item) and not self._stopping
                    and time.monotonic() < deadline):
