@@ -21,9 +21,9 @@ class QueueWorker:
     ``submit`` never blocks: on a full queue it drops the oldest waiting item (or refuses the
     new one with 'drop_newest', or with 'thin' the waiting item whose loss leaves the
     smallest gap, so that what is lost is spread evenly) and counts it in ``dropped``.
-    ``ready(item)``, if given, is polled up to ``wait_s`` before an item is processed. ``skip()``, if given, is asked
-    before each item: True drops it unprocessed, counted in ``skipped`` (another stage needs
-    the CPU more). Exceptions are counted in ``errors`` and passed to ``on_error``; the
+    ``ready(item)``, if given, is polled up to ``wait_s`` before an item is processed.
+    ``skip()``, if given, is asked before each item: True drops it unprocessed, counted in
+    ``skipped`` (another stage needs the CPU more). Exceptions are counted in ``errors`` and passed to ``on_error``; the
     thread keeps going. ``processed`` counts the items that ran without error.
     """
 
