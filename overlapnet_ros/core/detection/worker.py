@@ -23,8 +23,9 @@ class QueueWorker:
     smallest gap, so that what is lost is spread evenly) and counts it in ``dropped``.
     ``ready(item)``, if given, is polled up to ``wait_s`` before an item is processed.
     ``skip()``, if given, is asked before each item: True drops it unprocessed, counted in
-    ``skipped`` (another stage needs the CPU more). Exceptions are counted in ``errors`` and passed to ``on_error``; the
-    thread keeps going. ``processed`` counts the items that ran without error.
+    ``skipped`` (another stage needs the CPU more). Exceptions are counted in ``errors``
+    and passed to ``on_error``; the thread keeps going. ``processed`` counts the items that
+    ran without error.
     """
 
     def __init__(self, process, queue_size: int, drop_policy: str = 'drop_oldest',
