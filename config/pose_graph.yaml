@@ -19,6 +19,7 @@ pose_graph:
     # Output: trajectory_kitti.txt, trajectory_tum.txt, pose_graph_config.yaml; '' disables
     trajectory_out: pose_graph_out
     path_period_s: 1.0                     # 0: publish the path after every update
+    path_max_poses: 2000                   # a longer path is thinned (every k-th + newest)
     diagnostics_period_s: 1.0
     # Loop factors: robust kernel (cauchy | huber), width in loop-noise standard deviations
     robust_kernel: huber

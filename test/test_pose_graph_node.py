@@ -24,7 +24,8 @@ from overlapnet_ros.core.mapping.gtsam_tangent import adjoint, tangent_to_ros_co
 from overlapnet_ros.core.mapping.pose_graph import PoseGraphConfig
 from overlapnet_ros.core.mapping.trajectory import ate_rmse, read_kitti, read_tum
 from overlapnet_ros.ros.messages import (loop_closure_to_message, matrix_to_pose, path_to_arrays,
-                                         pose_to_matrix, seconds_to_stamp, stamp_to_seconds)
+                                         pose_to_matrix, seconds_to_stamp, stamp_to_seconds,
+                                         thinned_path_indices)
 from overlapnet_ros.ros.pose_graph_node import NodeConfig
 import pytest
 import rclpy
@@ -243,6 +244,21 @@ def test_node_corrects_drift_rejects_outliers_and_saves(ros, tmp_path):
     assert 'skipped bad loop message' in log
     np.testing.assert_allclose(read_kitti(out / 'trajectory_kitti.txt'), path_poses, atol=1e-6)
     assert len(read_tum(out / 'trajectory_tum.txt')[0]) == len(gt)
+
+
+@pytest.mark.parametrize('n, most', [(0, 2000), (1, 2000), (2000, 2000), (2001, 2000),
+                                     (20000, 2000), (18_123, 2000)])
+def test_a_long_path_is_thinned_evenly_and_keeps_both_ends(n, most):
+    keep = thinned_path_indices(n, most)
+    if n == 0:
+        assert len(keep) == 0
+        return
+    assert keep[0] == 0 and keep[-1] == n - 1 and len(keep) <= most + 1
+    assert np.all(np.diff(keep) > 0)
+    if n <= most:
+        assert len(keep) == n  # short paths are whole
+    else:
+        assert np.diff(keep)[:-1].max() == np.diff(keep)[:-1].min()  # every k-th
 
 
 def test_sigterm_writes_files_and_the_config_used(ros, tmp_path):

@@ -106,6 +106,12 @@ def path_message(stamps: np.ndarray, poses: np.ndarray, frame_id: str) -> Path:
     return msg
 
 
+def thinned_path_indices(n: int, max_poses: int) -> np.ndarray:
+    """Pick at most ~max_poses of n path poses: every k-th, and always the newest."""
+    step = max(1, -(-n // max_poses))  # ceil(n / max_poses)
+    return np.unique(np.r_[np.arange(0, n, step), n - 1]).astype(int) if n else np.zeros(0, int)
+
+
 def path_to_arrays(msg: Path):
     """nav_msgs/Path -> ((N,) stamps in seconds, (N, 4, 4) poses)."""
     stamps = np.array([stamp_to_seconds(p.header.stamp) for p in msg.poses])

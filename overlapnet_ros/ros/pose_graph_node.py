@@ -27,7 +27,7 @@ from overlapnet_ros.core.mapping.trajectory import write_trajectory
 from overlapnet_ros.ros.messages import (diagnostic_status, loop_closure_from_message,
                                          path_message, pose_to_matrix,
                                          pose_with_covariance_message, stamp_to_seconds,
-                                         transform_message)
+                                         thinned_path_indices, transform_message)
 from overlapnet_ros.ros.parameters import ParameterSchema
 from pydantic import BaseModel, ConfigDict, Field
 import rclpy
@@ -64,7 +64,12 @@ class NodeConfig(BaseModel):
     trajectory_out: str = Field('pose_graph_out', description='folder for trajectory_kitti.txt '
                                 'and trajectory_tum.txt on ~/save and at shutdown; empty: off')
     path_period_s: float = Field(1.0, ge=0, description='min seconds between path messages '
-                                 '(a 5,000-pose path costs ~0.3 s); 0: after every update')
+                                 '(building a 5,000-pose path takes ~0.1 s); 0: after every '
+                                 'update')
+    path_max_poses: int = Field(
+        2000, ge=2, description='a longer path is published thinned to every k-th pose (and '
+        'the newest), so that its cost stays bounded on a long run (20,000 poses: 0.33 s a '
+        'message); the saved trajectories keep every pose')
     diagnostics_period_s: float = Field(1.0, gt=0, description='seconds between diagnostics')
 
 
@@ -199,7 +204,9 @@ class PoseGraphNode(Node):
         if not self._path_dirty or self.graph.stats.odometry_nodes == 0:
             return
         try:
-            self.path_pub.publish(path_message(self.graph.stamps, self.graph.poses(),
+            stamps, poses = self.graph.stamps, self.graph.poses()
+            keep = thinned_path_indices(len(poses), self.settings.path_max_poses)
+            self.path_pub.publish(path_message(stamps[keep], poses[keep],
                                                self.settings.map_frame))
         except Exception as error:  # nothing escapes a timer either
             self.get_logger().error(f'could not publish the path: {type(error).__name__}: '
