@@ -245,6 +245,9 @@ def test_nodes_survive_fuzz_over_dds_and_keep_the_valid_stream(tmp_path, kitti_d
             n_clouds = 1 + k + sum(n for (t, _), n in sent.items() if t == 'cloud')
             spin_until(executor, lambda: count('detector', 'scans_received') == n_clouds, 300,
                        f'{n_clouds} clouds received', detector)
+            # and the pose graph has the gap's odometry before the next valid scan's (the
+            # detector's odometry of it could overtake the fuzzer's: two publishers)
+            spin_until(executor, lambda: caught_up(k), 120, 'the gap to be handled', detector)
         n_clouds = len(order) + sum(n for (t, _), n in sent.items() if t == 'cloud')
         unknown = sent.get(('loop', 'unknown_stamp'), 0)
         try:
