@@ -133,8 +133,8 @@ class Verifier:
         from kiss_icp.registration import Registration
         self.config = config or VerificationConfig()
         c = self.config
-        self._registration = Registration(c.max_iterations, c.convergence_criterion,
-                                          c.max_threads)
+        self._registration = (Registration(c.max_iterations, c.convergence_criterion,
+                                           c.max_threads) if c.backend == 'kiss_icp' else None)
         self.stats = VerificationStats()
 
     def prepare_scan(self, points: np.ndarray) -> np.ndarray:
