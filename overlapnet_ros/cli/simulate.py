@@ -1,10 +1,11 @@
 """
 ``overlapnet simulate``: ray cast a drive through the synthetic town to a KITTI folder or bag.
 
-Writes the sequence (KITTI: ``velodyne/*.bin``, ``poses.txt`` with identity ``Tr``,
-``calib.txt``, ``times.txt``; rosbag2: PointCloud2 on ``/points`` and ground truth on
-``/ground_truth``), plus ``map.png`` (town and route) and ``simulator.yaml`` (the config
-used; pass it back with ``--config`` to reproduce the data).
+Writes the sequence (KITTI: ``velodyne/*.bin``, ``labels/*.label`` (SemanticKITTI ids),
+``poses.txt`` with identity ``Tr``, ``calib.txt``, ``times.txt``; rosbag2: PointCloud2 with a
+uint32 ``label`` field on ``/points`` and ground truth on ``/ground_truth``), plus
+``map.png`` (town and route) and ``simulator.yaml`` (the config used; pass it back with
+``--config`` to reproduce the data).
 """
 
 import json
@@ -51,6 +52,9 @@ def _prepare(out: Path, fmt: str, overwrite: bool) -> None:
     if (out / 'velodyne').is_dir():
         for scan in (out / 'velodyne').glob('*.bin'):
             scan.unlink()
+    if (out / 'labels').is_dir():
+        for labels in (out / 'labels').glob('*.label'):
+            labels.unlink()
     for name in _KITTI_FILES:
         (out / name).unlink(missing_ok=True)
 

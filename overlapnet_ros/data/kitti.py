@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 from overlapnet_ros.core.geometry.rigid import rigid_poses
+from overlapnet_ros.core.images.semantics import labelled_scan, read_label_file
 from overlapnet_ros.core.mapping.trajectory import read_kitti
 from tqdm import tqdm
 
@@ -55,6 +56,7 @@ class KittiSequence:
     ``seq[i]`` -> (N, 4) float32 scan; ``poses`` (N, 4, 4) LiDAR poses in the world (None
     without a poses file); ``timestamps`` (N,) seconds; ``frames`` (N,) the frame number of
     each scan (its file name), which picks its rows of times.txt and poses.txt.
+    ``labelled(i)`` gives the scan with its SemanticKITTI labels (``labels/NNNNNN.label``).
     """
 
     def __init__(self, folder, poses_file=None):
@@ -96,19 +98,33 @@ class KittiSequence:
         from overlapnet_ros.data.scan_files import read_scan
         return read_scan(self.scan_files[index])
 
+    def label_file(self, index: int) -> Path:
+        """Return the SemanticKITTI label file of scan ``index`` (it may not exist)."""
+        return self.folder / 'labels' / f'{self.scan_files[index].stem}.label'
+
+    def labelled(self, index: int):
+        """Scan ``index`` and its (N,) uint32 labels, None without a label file."""
+        points = self[index]
+        path = self.label_file(index)
+        return points, read_label_file(path, len(points)) if path.is_file() else None
+
 
 def write_kitti_sequence(sequence, out_dir, progress: bool = True) -> Path:
     """
     Write any dataset-contract sequence as a KITTI folder with identity ``Tr``.
 
     Writes velodyne/NNNNNN.bin, poses.txt (LiDAR poses, as Tr is identity), times.txt and
-    calib.txt. Returns the folder.
+    calib.txt, and labels/NNNNNN.label (SemanticKITTI uint32) for a labelled sequence.
+    Returns the folder.
     """
     out = Path(out_dir)
     (out / 'velodyne').mkdir(parents=True, exist_ok=True)
     for i in tqdm(range(len(sequence)), desc='kitti', unit='scan', disable=not progress):
-        np.ascontiguousarray(sequence[i], dtype=np.float32).tofile(
-            out / 'velodyne' / f'{i:06d}.bin')
+        points, labels = labelled_scan(sequence, i)
+        np.ascontiguousarray(points, dtype=np.float32).tofile(out / 'velodyne' / f'{i:06d}.bin')
+        if labels is not None:
+            (out / 'labels').mkdir(exist_ok=True)
+            np.asarray(labels, '<u4').tofile(out / 'labels' / f'{i:06d}.label')
     if sequence.poses is not None:
         np.savetxt(out / 'poses.txt', np.asarray(sequence.poses)[:, :3].reshape(-1, 12),
                    fmt='%.9e')

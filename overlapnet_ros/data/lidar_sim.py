@@ -112,12 +112,15 @@ class RaycastScene:
     vertices: (V, 3), faces: (F, 3) world frame, metres. face_reflectivity: (F,) in [0, 1],
     NaN where ``ground_reflectivity(xy (N, 2)) -> (N,)`` gives it. porous: (F,) bool, faces
     of foliage the beam partly penetrates. face_dropout: (F,) extra chance of losing a
-    return (glass), or None. threads: ray-casting threads (Embree releases the GIL).
+    return (glass), or None. face_label: (F,) SemanticKITTI id of each face, or None (all
+    0, unlabeled); ``ground_label(xy (N, 2)) -> (N,)`` gives it on the ground faces.
+    threads: ray-casting threads (Embree releases the GIL).
     """
 
     def __init__(self, vertices, faces, face_reflectivity, porous,
                  ground_reflectivity: Callable[[np.ndarray], np.ndarray], face_dropout=None,
-                 threads: int = 2):
+                 threads: int = 2, face_label=None,
+                 ground_label: Callable[[np.ndarray], np.ndarray] | None = None):
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
         # Embree works in float32: cast about the centre to keep millimetre precision.
@@ -134,6 +137,9 @@ class RaycastScene:
         self.face_dropout = np.zeros(len(faces), np.float32) if face_dropout is None else (
             np.asarray(face_dropout, dtype=np.float32))
         self.ground_reflectivity = ground_reflectivity
+        self.face_label = np.zeros(len(faces), np.uint16) if face_label is None else (
+            np.asarray(face_label, dtype=np.uint16))
+        self.ground_label = ground_label
         self.threads = max(1, int(threads))
         self._pool, self._pool_pid = None, None
 
@@ -167,11 +173,17 @@ class RaycastScene:
 
 @dataclass
 class LidarScan:
-    """One scan: points (N, 4) float32 x, y, z (m, sensor frame), intensity; beam, face (N,)."""
+    """
+    One scan of the simulated sensor.
+
+    points (N, 4) float32 x, y, z (m, sensor frame), intensity; beam, face (N,); label (N,)
+    uint32 SemanticKITTI packing (semantic id in the lower 16 bits, instance 0).
+    """
 
     points: np.ndarray
     beam: np.ndarray
     face: np.ndarray
+    label: np.ndarray
 
 
 class SpinningLidar:
@@ -238,6 +250,9 @@ class SpinningLidar:
         ground = np.flatnonzero(np.isnan(reflectivity))
         hit_xy = origin[:2] + np.take(world, ground, axis=0)[:, :2] * distance[ground, None]
         reflectivity[ground] = scene.ground_reflectivity(hit_xy)
+        label = scene.face_label[face].astype(np.uint32)
+        if scene.ground_label is not None:
+            label[ground] = scene.ground_label(hit_xy)
         normals = np.take(scene.face_normals, face, axis=0)
         cos_incidence = np.abs(normals[:, 0] * world[:, 0] + normals[:, 1] * world[:, 1]
                                + normals[:, 2] * world[:, 2])
@@ -250,4 +265,4 @@ class SpinningLidar:
         intensity = reflectivity * incidence * falloff
         intensity += c.intensity_noise * rng.standard_normal(len(intensity), dtype=f32)
         np.clip(intensity, 0.0, 1.0, out=points[:, 3])
-        return LidarScan(points=points, beam=beam, face=face)
+        return LidarScan(points=points, beam=beam, face=face, label=label)

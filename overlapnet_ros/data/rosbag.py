@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from overlapnet_ros.core.geometry.rigid import quaternion_rotations
 from overlapnet_ros.core.images.pointcloud import decode_pointcloud2, encode_xyzi
+from overlapnet_ros.core.images.semantics import labelled_scan
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from scipy.spatial.transform import Rotation
@@ -35,9 +36,10 @@ def _header(stamp_s: float, frame_id: str):
     return _types('std_msgs/msg/Header')(stamp=time, frame_id=frame_id)
 
 
-def pointcloud2_message(points: np.ndarray, stamp_s: float, frame_id: str = 'velodyne'):
-    """Build a rosbags PointCloud2 of (N, 4) float32 x, y, z, intensity."""
-    encoded = encode_xyzi(points)
+def pointcloud2_message(points: np.ndarray, stamp_s: float, frame_id: str = 'velodyne',
+                        labels: np.ndarray | None = None):
+    """Build a rosbags PointCloud2 of (N, 4) float32 x, y, z, intensity (+ uint32 label)."""
+    encoded = encode_xyzi(points, labels)
     field_type = _types('sensor_msgs/msg/PointField')
     fields = [field_type(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
               for f in encoded['fields']]
@@ -93,6 +95,7 @@ def write_sequence_bag(sequence, out_path, storage: str = 'mcap', points_topic='
     """
     Write a dataset-contract sequence (scans, ``poses``, ``timestamps``) as a rosbag2.
 
+    A sequence with semantic labels (``labelled``) gets them as a uint32 ``label`` field.
     storage: ``'mcap'`` or ``'sqlite3'``. The bag folder must not exist yet.
     """
     if storage not in STORAGES:
@@ -108,7 +111,8 @@ def write_sequence_bag(sequence, out_path, storage: str = 'mcap', points_topic='
         for i in tqdm(range(len(sequence)), desc='rosbag2', unit='scan', disable=not progress):
             stamp = float(sequence.timestamps[i])
             stamp_ns = int(round(stamp * 1e9))
-            cloud = pointcloud2_message(sequence[i], stamp, frame_id)
+            points, labels = labelled_scan(sequence, i)
+            cloud = pointcloud2_message(points, stamp, frame_id, labels)
             writer.write(clouds, stamp_ns, TYPESTORE.serialize_cdr(cloud, POINTCLOUD2))
             if truth is not None:
                 odom = odometry_message(sequence.poses[i], stamp, child_frame_id=frame_id)
@@ -144,16 +148,19 @@ class BagSequence:
 
     Decodes every cloud of ``points_topic`` once (kept in memory); poses come from the
     Odometry on ``ground_truth_topic`` with the same stamp (None if the bag has none).
+    Clouds with a ``label`` field give ``labelled(i)`` their labels.
     """
 
     def __init__(self, bag_path, points_topic='/points', ground_truth_topic='/ground_truth'):
         self.path = Path(bag_path)
-        scans, stamps, truth = [], [], {}
+        scans, stamps, truth, self.labels = [], [], {}, []
         for topic, msgtype, timestamp, raw in iter_bag_messages(
                 self.path, topics={points_topic, ground_truth_topic}):
             msg = TYPESTORE.deserialize_cdr(raw, msgtype)
             if topic == points_topic:
-                scans.append(decode_pointcloud2(msg).points)
+                cloud = decode_pointcloud2(msg)
+                scans.append(cloud.points)
+                self.labels.append(cloud.labels)
                 stamps.append(stamp_of(msg))
             elif msgtype == ODOMETRY:
                 truth[round(stamp_of(msg), 6)] = pose_of_odometry(
@@ -171,3 +178,8 @@ class BagSequence:
 
     def __getitem__(self, index: int) -> np.ndarray:
         return self.scans[index]
+
+    def labelled(self, index: int):
+        """Scan ``index`` and its (N,) labels, None if its cloud has no ``label`` field."""
+        labels = self.labels[index]
+        return self.scans[index], None if labels is None else labels.astype(np.uint32)

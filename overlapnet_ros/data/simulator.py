@@ -10,11 +10,12 @@ random access gives exactly what sequential reading gives, in any process.
 """
 
 import numpy as np
+from overlapnet_ros.core.images.semantics import LABEL_IDS
 from overlapnet_ros.data.lidar_sim import (LidarConfig, LidarScan, mount_transform, RaycastScene,
                                            SpinningLidar)
 from overlapnet_ros.data.route import build_route, RouteConfig
 from overlapnet_ros.data.town import (generate_town, POROUS_SURFACES, SURFACE_DROPOUT,
-                                      SURFACE_NAMES, TownConfig)
+                                      SURFACE_LABELS, SURFACE_NAMES, TownConfig)
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -86,11 +87,15 @@ class SimulatedSequence:
             dropout = np.zeros(len(SURFACE_NAMES), np.float32)
             for name, chance in SURFACE_DROPOUT.items():
                 dropout[SURFACE_NAMES.index(name)] = chance
+            labels = np.array([LABEL_IDS[SURFACE_LABELS[name]] for name in SURFACE_NAMES],
+                              np.uint16)
             self._scene = RaycastScene(self.town.mesh.vertices, self.town.mesh.faces,
                                        self.town.face_reflectivity, porous,
                                        self.town.ground_texture.lookup,
                                        face_dropout=dropout[self.town.face_surface],
-                                       threads=self.config.raycast_threads)
+                                       threads=self.config.raycast_threads,
+                                       face_label=labels[self.town.face_surface],
+                                       ground_label=self.town.ground_texture.label)
         return self._scene
 
     def __len__(self) -> int:
@@ -101,8 +106,13 @@ class SimulatedSequence:
         """Scan ``index`` as (N, 4) float32 x, y, z (m, LiDAR frame) and intensity (0-1)."""
         return self.scan(index).points
 
+    def labelled(self, index: int):
+        """Scan ``index`` and its (N,) uint32 SemanticKITTI labels (one ray cast)."""
+        scan = self.scan(index)
+        return scan.points, scan.label
+
     def scan(self, index: int) -> LidarScan:
-        """Scan ``index`` with the beam and mesh face of every point."""
+        """Scan ``index`` with the beam, mesh face and semantic label of every point."""
         index = int(index)
         if index < 0:
             index += len(self)

@@ -19,10 +19,10 @@ furniture, boundaries), ``buildings`` (the lots), ``generate`` (generate_town, T
 from overlapnet_ros.data.town.config import TownConfig
 from overlapnet_ros.data.town.generate import generate_town, Town
 from overlapnet_ros.data.town.streets import make_streets, StreetNetwork
-from overlapnet_ros.data.town.surfaces import (POROUS_SURFACES, SURFACE_DROPOUT, SURFACE_NAMES,
-                                               SURFACES)
+from overlapnet_ros.data.town.surfaces import (POROUS_SURFACES, SURFACE_DROPOUT, SURFACE_LABELS,
+                                               SURFACE_NAMES, SURFACES)
 from overlapnet_ros.data.town.terrain import GroundTexture, make_terrain, Terrain
 
 __all__ = ['generate_town', 'GroundTexture', 'make_streets', 'make_terrain', 'POROUS_SURFACES',
-           'StreetNetwork', 'SURFACE_DROPOUT', 'SURFACE_NAMES', 'SURFACES', 'Terrain', 'Town',
-           'TownConfig']
+           'StreetNetwork', 'SURFACE_DROPOUT', 'SURFACE_LABELS', 'SURFACE_NAMES', 'SURFACES',
+           'Terrain', 'Town', 'TownConfig']

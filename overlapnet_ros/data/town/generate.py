@@ -112,11 +112,11 @@ def generate_town(config: TownConfig | None = None, seed: int = 0) -> Town:
                    + config.building_depth_m[1] + 10.0)
     _add_outskirts(builder, rng, lo, hi, corners.min(axis=0) - lots_extent,
                    corners.max(axis=0) + lots_extent, config.outskirts_tree_density_per_km2)
-    texture = rasterise_ground(streets, lo, hi, config.texture_resolution_m, rng)
+    texture, ground_labels = rasterise_ground(streets, lo, hi, config.texture_resolution_m, rng)
     vertices, faces, surface, reflectivity = builder.build()
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     return Town(mesh=mesh, face_surface=surface, face_reflectivity=reflectivity,
                 streets=streets, terrain=terrain,
-                ground_texture=GroundTexture(values=texture, origin=lo,
+                ground_texture=GroundTexture(values=texture, origin=lo, labels=ground_labels,
                                              resolution_m=config.texture_resolution_m),
                 footprints=builder.footprints(), trees=builder.trees())

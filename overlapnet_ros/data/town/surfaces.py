@@ -14,6 +14,15 @@ SURFACES = {
     'hedge': (0.35, 0.50), 'furniture': (0.20, 0.55), 'sign': (0.75, 0.95),
 }
 SURFACE_NAMES = tuple(SURFACES)
+# The SemanticKITTI class of each surface; the ground's comes from its label raster (road,
+# parking, lane-marking, terrain). Curbs are sidewalk and garden walls building, as
+# SemanticKITTI annotates them; benches, bins and bollards are other-object.
+SURFACE_LABELS = {
+    'ground': 'terrain', 'sidewalk': 'sidewalk', 'curb': 'sidewalk', 'building': 'building',
+    'roof': 'building', 'car': 'car', 'glass': 'building', 'pole': 'pole', 'trunk': 'trunk',
+    'foliage': 'vegetation', 'fence': 'fence', 'wall': 'building', 'hedge': 'vegetation',
+    'furniture': 'other-object', 'sign': 'traffic-sign',
+}
 # Foliage is porous: returns come from inside the crown, not its hull.
 POROUS_SURFACES = ('foliage', 'hedge')
 # Extra chance that a return is lost on a surface: most of the beam passes through glass.

@@ -8,6 +8,7 @@ mesh, and ``rasterise_ground`` paints grass, asphalt and lane markings into the 
 from dataclasses import dataclass
 
 import numpy as np
+from overlapnet_ros.core.images.semantics import LABEL_IDS
 from overlapnet_ros.data.town.config import TownConfig
 from overlapnet_ros.data.town.streets import StreetNetwork
 from scipy import ndimage
@@ -36,18 +37,30 @@ class Terrain:
 
 @dataclass
 class GroundTexture:
-    """Ground reflectivity raster: ``values[row, col]`` (uint8, 255 = 1), cell ``res`` metres."""
+    """
+    Ground rasters of cell ``resolution_m`` metres.
+
+    ``values[row, col]`` reflectivity (uint8, 255 = 1), ``labels[row, col]`` SemanticKITTI
+    id (road, parking, lane-marking, terrain).
+    """
 
     values: np.ndarray
     origin: np.ndarray
     resolution_m: float
+    labels: np.ndarray
+
+    def _cells(self, xy: np.ndarray) -> np.ndarray:
+        cells = ((xy - self.origin) / self.resolution_m).astype(np.int64)
+        np.clip(cells, 0, np.array(self.values.shape[::-1]) - 1, out=cells)
+        return cells[:, 1] * self.values.shape[1] + cells[:, 0]
 
     def lookup(self, xy: np.ndarray) -> np.ndarray:
         """Reflectivity (0-1) at (N, 2) world positions; (N,) float32."""
-        cells = ((xy - self.origin) / self.resolution_m).astype(np.int64)
-        np.clip(cells, 0, np.array(self.values.shape[::-1]) - 1, out=cells)
-        flat = cells[:, 1] * self.values.shape[1] + cells[:, 0]
-        return np.take(self.values, flat) * np.float32(1.0 / 255.0)
+        return np.take(self.values, self._cells(xy)) * np.float32(1.0 / 255.0)
+
+    def label(self, xy: np.ndarray) -> np.ndarray:
+        """Return the SemanticKITTI id of the ground at (N, 2) world positions; (N,) uint16."""
+        return np.take(self.labels, self._cells(xy))
 
 
 def make_terrain(config: TownConfig, rng: np.random.Generator, n_waves: int = 3) -> Terrain:
@@ -80,13 +93,18 @@ def add_ground(builder, lo, hi, resolution_m: float):
     builder.add_mesh(vertices, faces, 'ground', np.nan)
 
 
-def rasterise_ground(streets: StreetNetwork, lo, hi, resolution_m: float, rng) -> np.ndarray:
-    """Rasterise ground reflectivity: grass with patches, asphalt, lane markings."""
+def rasterise_ground(streets: StreetNetwork, lo, hi, resolution_m: float, rng):
+    """
+    Rasterise the ground: grass with patches, asphalt with parking lanes, lane markings.
+
+    Returns the reflectivity raster (uint8) and the SemanticKITTI id raster (uint16).
+    """
     cols = int(np.ceil((hi[0] - lo[0]) / resolution_m))
     rows = int(np.ceil((hi[1] - lo[1]) / resolution_m))
     coarse = rng.uniform(-1.0, 1.0, (rows // 32 + 2, cols // 32 + 2))
     patches = ndimage.zoom(coarse, (rows / coarse.shape[0], cols / coarse.shape[1]), order=1)
     values = 0.42 + 0.07 * patches[:rows, :cols] + rng.normal(0, 0.03, (rows, cols))
+    labels = np.full((rows, cols), LABEL_IDS['terrain'], np.uint16)
     lane = streets.lane_width_m
     for edge, (a, b) in enumerate(streets.segments()):
         curb, lanes = streets.curb_offset_m[edge], streets.lanes[edge]
@@ -111,4 +129,7 @@ def rasterise_ground(streets: StreetNetwork, lo, hi, resolution_m: float, rng) -
         paint = rng.uniform(0.75, 0.95)
         window = values[gy, gx]
         values[gy, gx] = np.where(road, np.where(marks, paint, asphalt), window)
-    return np.clip(np.round(values * 255), 0, 255).astype(np.uint8)
+        kind = np.where(across > lanes * lane + 0.1, LABEL_IDS['parking'], LABEL_IDS['road'])
+        kind = np.where(marks, LABEL_IDS['lane-marking'], kind)
+        labels[gy, gx] = np.where(road, kind, labels[gy, gx])
+    return np.clip(np.round(values * 255), 0, 255).astype(np.uint8), labels
