@@ -441,7 +441,8 @@ def check_structure(metrics, methods=METHODS):
     """Assert the metrics.json contract (README) and the invariants of its numbers."""
     assert set(metrics) == {'sequence', 'methods', 'prior_gate', 'yaw_error_deg',
                             'icp_error_m', 'ate_m', 'loops', 'runtime_ms', 'wall_time_s',
-                            'config'}
+                            'config', 'models'}
+    assert metrics['models']['main']['yaw_error_deg'] == metrics['yaw_error_deg']
     assert set(metrics['methods']) == set(methods)
     for name, m in metrics['methods'].items():
         recall = np.array([np.nan if v is None else v for v in m['recall_at_n']])
@@ -566,6 +567,49 @@ def test_real_kitti_sample_with_kiss_icp(kitti_dir, loop_kitti, tmp_path):
     assert metrics['methods']['ours_no_prior']['n_with_loop'] == 6
     assert metrics['ate_m']['odometry'] < 0.5  # KISS-ICP tracks the real drive
     assert metrics['config']['detector']['odometry']['source'] == 'internal'
+
+
+def test_compared_models_are_scored_on_the_same_queries_and_truth(loop_kitti, tmp_path,
+                                                                  capsys):
+    """An all-cues copy of the geometric model (new channels at zero weight) scores alike."""
+    import torch
+    from overlapnet_ros.core.images.channels import SemanticPCA
+    from overlapnet_ros.core.network.checkpoint import load_checkpoint, save_checkpoint
+    from overlapnet_ros.core.network.model import OverlapNet
+    from overlapnet_ros.training.inputs import widen_input
+    folder, weights, settings = loop_kitti
+    geometric = load_checkpoint(weights)
+    channels = ('range', 'normal', 'semantic', 'intensity')
+    pca = SemanticPCA.fit(np.eye(20)[np.arange(100) % 20])
+    wide = OverlapNet(geometric.config.model_copy(update={'channels': channels,
+                                                          'semantic_pca': pca}))
+    wide.load_state_dict(widen_input(geometric.state_dict(), geometric.config.channels,
+                                     channels))
+    save_checkpoint(tmp_path / 'wide.pt', wide)
+    torch.set_num_threads(1)
+    out = tmp_path / 'compare'
+    assert evaluate([folder, '--out', out, '--weights', weights, '--config', settings,
+                     '--compare', f'wide={tmp_path / "wide.pt"}', '--exclude-recent', 20,
+                     '--query-stride', 6, '--baselines', '', '--odometry', 'drift',
+                     '--max-icp', 1, '--quiet']) == 0
+    metrics = json.loads((out / 'metrics.json').read_text())
+    methods = metrics['methods']
+    assert {'ours_no_prior@wide', 'ours_prior@wide', 'ours_two_stage@wide'} <= set(methods)
+    for name in ('ours_no_prior', 'ours_prior', 'ours_two_stage'):
+        for key in ('auc', 'f1max', 'recall_at_1', 'n_with_loop'):
+            assert methods[f'{name}@wide'][key] == pytest.approx(methods[name][key],
+                                                                 abs=1e-6), (name, key)
+    models = metrics['models']
+    assert models['wide']['channels'] == list(channels)
+    assert models['wide']['overlap_error']['pairs'] == models['main']['overlap_error'][
+        'pairs'] > 0
+    assert models['wide']['overlap_error']['mae'] == pytest.approx(
+        models['main']['overlap_error']['mae'], abs=1e-5)
+    assert models['wide']['yaw_error_deg']['mean'] == pytest.approx(
+        models['main']['yaw_error_deg']['mean'], abs=1e-3)
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summary['models']) == {'main', 'wide'}
+    assert evaluate([folder, '--out', out, '--compare', 'broken']) == 2
 
 
 def test_simulated_spec_and_errors(tmp_path, loop_kitti, capsys):

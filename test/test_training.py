@@ -188,7 +188,7 @@ def test_dataset_augmentation_label_follows_the_image(kitti_prepared):
     plain = PairDataset([kitti_prepared])
     rolls_only = AugmentConfig(sensor=None)
     augmented = PairDataset([kitti_prepared], augment=rolls_only, seed=3)
-    inputs = np.load(kitti_prepared / 'inputs.npy')
+    inputs = np.load(kitti_prepared / 'inputs.npy')[:, :4]  # range, normal of 5 planes
     shifts = []
     for index in range(len(plain)):
         item = augmented[index]
@@ -452,7 +452,7 @@ def test_retrieval_validation_scores_the_best_candidate_per_query(tmp_path, kitt
     """An oracle-like model (identical scans overlap) answers every query with a true loop."""
     from overlapnet_ros.training.retrieval import retrieval_database, retrieval_metrics
     from overlapnet_ros.training.retrieval import RetrievalConfig
-    inputs = np.load(kitti_prepared / 'inputs.npy')
+    inputs = np.load(kitti_prepared / 'inputs.npy')[:, :4]  # range and normal planes
     poses = np.load(kitti_prepared / 'poses.npy')
     drive = np.concatenate([inputs, inputs])  # the 10 scans driven twice
     drive_poses = np.concatenate([poses, poses])

@@ -16,7 +16,11 @@ import numpy as np
 
 
 class _DiskCached:
-    """A sequence whose scans are kept as .npy files once made (ray casting is the slow part)."""
+    """
+    A simulated sequence whose scans and labels are kept as .npy files once made.
+
+    Ray casting is the slow part; ``[i]`` and ``labelled(i)`` read the files back.
+    """
 
     def __init__(self, sequence, folder):
         self.sequence, self.folder = sequence, Path(folder)
@@ -26,17 +30,22 @@ class _DiskCached:
         return len(self.sequence)
 
     def __getitem__(self, index):
-        path = self.folder / f'{int(index):06d}.npy'
+        return self.labelled(index)[0]
+
+    def labelled(self, index):
+        """Return scan ``index`` and its SemanticKITTI labels, ray cast on first use."""
+        path = self.folder / f'{int(index):06d}.npz'
         if path.is_file():
-            return np.load(path)
-        points = self.sequence[index]
+            with np.load(path) as stored:
+                return stored['points'], stored['labels']
+        points, labels = self.sequence.labelled(index)
         # Written under a per-process name, then renamed: the forked ground-truth workers
         # may make the same scan at once, and a reader never sees half a file.
         partial = path.with_suffix(f'.{os.getpid()}.tmp')
         with open(partial, 'wb') as stream:
-            np.save(stream, points)
+            np.savez(stream, points=points, labels=labels)
         partial.replace(path)
-        return points
+        return points, labels
 
 
 def open_sequence_for_evaluation(spec: str, poses=None, n_scans=None, scratch=None):
@@ -93,6 +102,13 @@ def build_configs(args):
         evaluation['max_candidates'] = args.max_candidates or None
     if args.baselines is not None:
         evaluation['baselines'] = [b for b in args.baselines.split(',') if b]
+    for item in args.compare or ():
+        name, _, path = item.partition('=')
+        if not name or not path:
+            raise ValueError(f'--compare takes NAME=CHECKPOINT, got {item!r}')
+        if not Path(path).is_file():
+            raise FileNotFoundError(f'--compare {name}: checkpoint not found: {path}')
+        evaluation.setdefault('compare', {})[name] = path
     evaluation['progress'] = not args.quiet
     try:
         return (DetectorConfig.model_validate(detector),
@@ -116,7 +132,12 @@ def run(args) -> int:
         metrics = evaluate_sequence(sequence, detector_config, config, out_dir=args.out)
     summary = {name: {k: m[k] for k in ('auc', 'f1max', 'recall_at_1')}
                for name, m in metrics['methods'].items()}
-    print(json.dumps({'methods': summary, 'yaw_error_deg': metrics['yaw_error_deg']['mean'],
+    models = {name: {'yaw_error_deg': [m['yaw_error_deg'].get('mean'),
+                                       m['yaw_error_deg'].get('std')],
+                     'overlap_mae': m['overlap_error']['mae']}
+              for name, m in metrics['models'].items()}
+    print(json.dumps({'methods': summary, 'models': models,
+                      'yaw_error_deg': metrics['yaw_error_deg']['mean'],
                       'ate_m': {k: metrics['ate_m'][k] for k in ('odometry', 'pose_graph')},
                       'wall_time_s': metrics['wall_time_s'],
                       'report': str(Path(args.out) / 'report.md')}))
@@ -138,6 +159,10 @@ def register(subparsers):
                                          'sim:SEED[:SCANS]')
     parser.add_argument('--out', required=True, help='report folder (created)')
     parser.add_argument('--weights', help='checkpoint (default: the shipped model)')
+    parser.add_argument('--compare', action='append', metavar='NAME=PT',
+                        help='another checkpoint scored in the same run (repeatable), e.g. '
+                             'allcues=overlapnet_ros/models/allcues.pt; its methods are '
+                             'reported as <method>@NAME')
     parser.add_argument('--poses', help='KITTI poses file if not SEQUENCE/poses.txt')
     parser.add_argument('--config', help='YAML with detector: / evaluation: sections (the '
                                          'config.yaml of an earlier run) or a detector config')

@@ -40,6 +40,9 @@ class EvaluationConfig(BaseModel):
     baseline_options: dict[str, dict] = Field(
         default_factory=dict, description='per baseline, its config fields, e.g. '
         '{m2dp: {max_points: 20000}}')
+    compare: dict[str, str] = Field(
+        default_factory=dict, description='other checkpoints scored in the same run, name -> '
+        'path; their methods are reported as <method>@<name>')
     max_icp: int = Field(50, ge=0, description='true loops for the ICP seed comparison')
     odometry: Literal['internal', 'drift'] = Field(
         'internal', description="internal: the pipeline's KISS-ICP; drift: ground truth with "

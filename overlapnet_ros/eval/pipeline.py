@@ -15,11 +15,13 @@ older than ``exclude_recent``), so that the same head evaluations serve both:
   the detector searches without a prior.
 
 The baselines (Scan Context, M2DP, range histogram) describe the same scans in the same pass
-and rank the same candidates. Ground-truth overlap (eq. 3) is computed only for the pairs
-that matter (``truth.ground_truth_pairs``). Then ICP seeded with the predicted yaw vs the
-identity, the pose graph fed with the loops the node would have verified, and ATE. Each
-step lives in its own module: scoring, drift, ranking, truth, accuracy, icp, loops; this
-one orders them and assembles metrics.json.
+and rank the same candidates; other models (``compare``, e.g. geometry only vs all cues)
+get their own pass over the same queries and candidates (``eval.compare``). Ground-truth
+overlap (eq. 3) is computed only for the pairs that matter (``truth.ground_truth_pairs``).
+Then ICP seeded with the predicted yaw vs the identity, the pose graph fed with the loops
+the node would have verified, and ATE. Each step lives in its own module: scoring, drift,
+ranking, truth, accuracy, icp, loops, compare; this one orders them and assembles
+metrics.json.
 """
 
 import math
@@ -28,6 +30,7 @@ import time
 import numpy as np
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.eval import accuracy
+from overlapnet_ros.eval.compare import compared_rankings, overlap_error, score_compared
 from overlapnet_ros.eval.config import EvaluationConfig
 from overlapnet_ros.eval.drift import drift_odometry
 from overlapnet_ros.eval.icp import icp_experiment, Verifications
@@ -95,6 +98,7 @@ class EvaluationPipeline:
         self.selector = prior_selector(self.used)
         add_prior(scoring, self.selector)
         self.scoring = scoring
+        self.compared = score_compared(self) if config.compare else {}
         self.clock['pipeline_s'] = time.perf_counter() - tick
 
     def _rank_and_ground_truth(self):
@@ -107,6 +111,8 @@ class EvaluationPipeline:
             self.rankings.update(rank_two_stage(
                 scoring, self.used.selector.descriptor_top_k or 25, n_keep,
                 scoring.timings_ms['descriptor_search']))
+        self.rankings.update(compared_rankings(self.compared, self.selector, n_keep,
+                                               self.used.selector.descriptor_top_k or 25))
         for name, baseline in self.baselines.items():
             scoring.timings_ms[f'{name}_match'] = []
             self.rankings[name] = rank_baseline(baseline, scoring.descriptors[name], scoring,
@@ -125,6 +131,17 @@ class EvaluationPipeline:
                         for name, r in self.rankings.items()}
         self.yaw = accuracy.yaw_errors(self.scoring, self.truth, self.gt_poses,
                                        self.config.loop_overlap)
+        self.models = {'main': {'weights': str(self.used.weights or 'default'),
+                                'channels': list(self.detector.model_config.channels),
+                                'yaw_error_deg': yaw_summary(*self.yaw),
+                                'overlap_error': overlap_error(self.scoring, self.truth)}}
+        for name, scoring in self.compared.items():
+            self.models[name] = {
+                'weights': self.config.compare[name],
+                'channels': list(scoring.channels),
+                'yaw_error_deg': yaw_summary(*accuracy.yaw_errors(
+                    scoring, self.truth, self.gt_poses, self.config.loop_overlap)),
+                'overlap_error': overlap_error(scoring, self.truth)}
 
     def _verify_and_optimise(self):
         """Run the ICP seed experiment, find the node's loops, optimise the pose graph."""
@@ -157,6 +174,7 @@ class EvaluationPipeline:
             'prior_gate': accuracy.gate_diagnostics(scoring, truth, self.selector,
                                                     config.loop_overlap),
             'yaw_error_deg': yaw_summary(*self.yaw),
+            'models': self.models,
             'icp_error_m': icp_summary(self.icp['pairs']),
             'ate_m': {'odometry': ate_rmse(scoring.poses, self.gt_poses),
                       'pose_graph': ate_rmse(self.optimised, self.gt_poses),

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 from overlapnet_ros.core.detection.selector import Gate, gate_candidates, SelectorConfig
+from overlapnet_ros.core.images.semantics import labelled_scan, point_semantics
 from overlapnet_ros.eval.config import EvaluationConfig
 from tqdm import tqdm
 
@@ -28,7 +29,8 @@ class ScoringPass:
     cumulative P and pose_covariances_ros (N, 6, 6): the odometry. descriptors: baseline
     name -> (N, ...). timings_ms: stage -> list of per-scan or per-query times. mahalanobis:
     per query (K_q,) distances of the candidates (``ranking.add_prior``). model_descriptors:
-    (N, D) the network's global descriptors, None without a descriptor head.
+    (N, D) the network's global descriptors, None without a descriptor head. channels: the
+    model's input channels.
     """
 
     queries: np.ndarray
@@ -42,6 +44,7 @@ class ScoringPass:
     timings_ms: dict = field(default_factory=dict)
     mahalanobis: list = field(default_factory=list)
     model_descriptors: np.ndarray | None = None
+    channels: tuple = ()
 
 
 class ScoringSelector:
@@ -125,8 +128,16 @@ def score_sequence(detector, sequence, queries, baselines: dict,
     kept = {'candidates': [], 'overlaps': [], 'yaws_deg': []}
     model_descriptors = []
     for i in tqdm(range(n), desc='pipeline', unit='scan', disable=not progress):
-        points = sequence[i]
-        scan = detector.embed(points, float(sequence.timestamps[i]))
+        semantics = None
+        if detector.needs_semantics:
+            points, labels = labelled_scan(sequence, i)
+            semantics = point_semantics(labels, None)
+            if semantics is None:
+                raise ValueError(f'scan {i} has no semantic labels, which the model '
+                                 f'{detector.model_config.channels} needs')
+        else:
+            points = sequence[i]
+        scan = detector.embed(points, float(sequence.timestamps[i]), semantics=semantics)
         model_descriptors.append(scan.descriptor)
         result = detector.search(scan)
         if result.odometry is not None:
@@ -150,4 +161,5 @@ def score_sequence(detector, sequence, queries, baselines: dict,
     return ScoringPass(np.asarray(queries, np.int64), kept['candidates'], kept['overlaps'],
                        kept['yaws_deg'], poses, covs, covs_ros, descriptors, timings,
                        model_descriptors=None if model_descriptors[0] is None
-                       else np.stack(model_descriptors))
+                       else np.stack(model_descriptors),
+                       channels=tuple(detector.model_config.channels))

@@ -185,3 +185,61 @@ def header_problem(msg, stream_frame: str | None, max_points: int):
         return 'too_many_points', (f'{msg.width} x {msg.height} points claimed, more than '
                                    f'max_points {max_points}')
     return None
+
+
+def model_fields(cloud, channels, encoding: str = 'semantic_kitti'):
+    """
+    Check a decoded cloud against the fields a model's channels need.
+
+    Returns (semantics, problem): semantics for ``LoopDetector.embed`` (None if the model
+    uses none); problem None, or a message naming the fields expected and those found.
+    """
+    from overlapnet_ros.core.images.semantics import point_semantics
+    semantics, missing = None, []
+    if 'semantic' in channels:
+        semantics = point_semantics(cloud.labels, cloud.probabilities, encoding)
+        if semantics is None:
+            missing.append('label (integer) or probabilities / prob_0, prob_1, ... (float)')
+    if 'intensity' in channels and not cloud.has_intensity:
+        missing.append('intensity')
+    if not missing:
+        return semantics, None
+    return None, (f'the model uses channels {list(channels)}: its clouds need the field(s) '
+                  f'{"; ".join(missing)}, but the clouds have {list(cloud.field_names)}. They '
+                  'are counted in scans_missing_fields and skipped (not as malformed): '
+                  'publish those fields, or run a model on channels the sensor gives (the '
+                  'geometric default)')
+
+
+def node_values(node, refused) -> dict:
+    """Return the detector node's counters and latency percentiles (ms) for /diagnostics."""
+    d, w = node.detector, node.worker
+    stats = d.verifier.stats
+    values = {'scans_received': node.counts['received'],
+              **{f'scans_{kind}': node.counts[kind] for kind in refused},
+              'scans_odometry_rejected': d.counters['odometry_rejected'],
+              'odometry_resets': d.counters['odometry_resets'],
+              'scans_tracked': node.tracker.processed,
+              'scans_dropped_odometry': node.tracker.dropped,
+              'odometry_errors': node.tracker.errors,
+              'odometry_queue_length': len(node.tracker),
+              'scans_dropped_load': w.dropped + w.skipped,
+              'scans_yielded_to_odometry': w.skipped,  # of those
+              'scans_searched': w.processed,
+              'scans_missed_upstream': node.gaps.missed,
+              'search_errors': w.errors, 'queue_length': len(w),
+              'queue_size': node.settings.queue_size, 'cache_entries': len(d.cache),
+              'loop_subscribers': node.loop_pub.get_subscription_count(),
+              'odometry_subscribers': (node.odom_pub.get_subscription_count()
+                                       if node.odom_pub is not None else 0),
+              'cache_session': d.cache.session, 'scans_without_odometry':
+              d.counters['no_odometry'], 'candidates_gated': d.counters['gated'],
+              'heads_evaluated': d.counters['evaluated'], 'icp_accepted': stats.accepted,
+              'icp_rejected': stats.verified - stats.accepted,
+              'loops_published': node.counts['loops_published']}
+    if hasattr(d.odometry, 'stats'):
+        values['odometry_messages'] = d.odometry.stats.messages
+        values['odometry_messages_refused'] = d.odometry.stats.messages_refused
+    for name, window in node.latency.items():
+        values.update(window.as_values(name))
+    return values

@@ -7,12 +7,11 @@ range images + leg embedding); the odometry thread tracks every scan in order (i
 if ever full, thins the waiting scans evenly); the search thread takes tracked scans from a
 bounded queue (``core.detection.worker.QueueWorker``: drops the oldest waiting, or the
 newest, and skips scans while the odometry has a backlog; all counted). A malformed cloud
-is logged, counted and skipped. On
-SIGINT/SIGTERM the search thread stops and, with ``persistence_dir``, the feature cache is
-written so that a restart resumes. The parameters (``ros.detector_parameters``) are
-declared from the config models by ``ros.parameters``.
-Run: ``ros2 run overlapnet_ros detector --ros-args --params-file config/detector.yaml`` (or
-``python -m overlapnet_ros.ros.detector_node``). Parameters: see ``config/detector.yaml``.
+is logged, counted and skipped; so is one without a field the model needs (said once). On
+SIGINT/SIGTERM the search stops and, with ``persistence_dir``, the cache is written. The
+parameters (``ros.detector_parameters``, ``config/detector.yaml``) are declared from the
+config models by ``ros.parameters``. Run: ``ros2 run overlapnet_ros detector --ros-args
+--params-file config/detector.yaml`` (or ``python -m overlapnet_ros.ros.detector_node``).
 """
 
 from dataclasses import dataclass
@@ -30,8 +29,8 @@ from overlapnet_ros.core.images.pointcloud import decode_pointcloud2
 from overlapnet_ros.core.network.checkpoint import default_weights_path
 from overlapnet_ros.ros.detector_messages import (cloud_qos, deskew_times, detector_diagnostics,
                                                   header_problem, LatencyWindow,
-                                                  lio_sam_message, loop_marker,
-                                                  odometry_message, StampGaps)
+                                                  lio_sam_message, loop_marker, model_fields,
+                                                  node_values, odometry_message, StampGaps)
 from overlapnet_ros.ros.detector_parameters import PARAMETERS
 from overlapnet_ros.ros.messages import (loop_closure_to_message, odometry_to_arrays,
                                          stamp_to_seconds)
@@ -46,7 +45,7 @@ import yaml
 
 # Clouds skipped at intake, by kind (each a /diagnostics counter scans_<kind>).
 REFUSED = ('malformed', 'too_few_points', 'too_many_points', 'intake_errors', 'bad_stamp',
-           'stale_stamp', 'stamp_jump', 'wrong_frame')
+           'stale_stamp', 'stamp_jump', 'wrong_frame', 'missing_fields')
 
 
 @dataclass
@@ -121,14 +120,19 @@ class DetectorNode(Node):
             self._skip(*problem)
             return
         try:
-            cloud = decode_pointcloud2(msg)
+            cloud = decode_pointcloud2(msg, semantics=self.detector.needs_semantics)
             if len(cloud.points) < self.settings.min_points:
                 self._skip('too_few_points', f'{len(cloud.points)} valid points, fewer than '
                            f'min_points {self.settings.min_points}')
                 return
+            semantics, problem = model_fields(cloud, self.detector.model_config.channels,
+                                              self.settings.label_encoding)
+            if problem:  # model and sensor disagree: not malformed, and said once
+                self._skip('missing_fields', problem)
+                return
             scan = self.detector.embed(cloud.points, stamp_to_seconds(msg.header.stamp),
                                        deskew_times(cloud.times,
-                                                    self.detector.config.odometry))
+                                                    self.detector.config.odometry), semantics)
         except ValueError as error:  # ScanRefused: a stamp out of order or far ahead
             self._skip(getattr(error, 'kind', 'malformed'), str(error))
             return
@@ -177,7 +181,10 @@ class DetectorNode(Node):
     def _skip(self, kind: str, reason: str):
         self.counts[kind] += 1
         n = self.counts[kind]
-        if n <= 20 or n % 100 == 0:  # every one at first, then a sample
+        if kind == 'missing_fields':  # the same for every cloud of the stream: once
+            if n == 1:
+                self.get_logger().error(reason)
+        elif n <= 20 or n % 100 == 0:  # every one at first, then a sample
             self.get_logger().warning(f'skipped cloud #{self.counts["received"]} '
                                       f'({kind.replace("_", " ")} #{n}): {reason}')
 
@@ -227,42 +234,9 @@ class DetectorNode(Node):
         self.get_logger().error(f'loop search failed ({self.worker.errors} so far): '
                                 f'{type(error).__name__}: {error}')
 
-    def diagnostic_values(self) -> dict:
-        """Counters and latency percentiles (ms) as shown on /diagnostics."""
-        d, w = self.detector, self.worker
-        stats = d.verifier.stats
-        values = {'scans_received': self.counts['received'],
-                  **{f'scans_{kind}': self.counts[kind] for kind in REFUSED},
-                  'scans_odometry_rejected': d.counters['odometry_rejected'],
-                  'odometry_resets': d.counters['odometry_resets'],
-                  'scans_tracked': self.tracker.processed,
-                  'scans_dropped_odometry': self.tracker.dropped,
-                  'odometry_errors': self.tracker.errors,
-                  'odometry_queue_length': len(self.tracker),
-                  'scans_dropped_load': w.dropped + w.skipped,
-                  'scans_yielded_to_odometry': w.skipped,  # of those
-                  'scans_searched': w.processed,
-                  'scans_missed_upstream': self.gaps.missed,
-                  'search_errors': w.errors, 'queue_length': len(w),
-                  'queue_size': self.settings.queue_size, 'cache_entries': len(d.cache),
-                  'loop_subscribers': self.loop_pub.get_subscription_count(),
-                  'odometry_subscribers': (self.odom_pub.get_subscription_count()
-                                           if self.odom_pub is not None else 0),
-                  'cache_session': d.cache.session, 'scans_without_odometry':
-                  d.counters['no_odometry'], 'candidates_gated': d.counters['gated'],
-                  'heads_evaluated': d.counters['evaluated'], 'icp_accepted': stats.accepted,
-                  'icp_rejected': stats.verified - stats.accepted,
-                  'loops_published': self.counts['loops_published']}
-        if hasattr(d.odometry, 'stats'):
-            values['odometry_messages'] = d.odometry.stats.messages
-            values['odometry_messages_refused'] = d.odometry.stats.messages_refused
-        for name, window in self.latency.items():
-            values.update(window.as_values(name))
-        return values
-
     def _publish_diagnostics(self):
         self.diag_pub.publish(detector_diagnostics(
-            self.get_name(), self.get_clock().now().to_msg(), self.diagnostic_values(),
+            self.get_name(), self.get_clock().now().to_msg(), node_values(self, REFUSED),
             REFUSED))
 
     def close(self) -> str:

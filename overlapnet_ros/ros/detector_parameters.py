@@ -96,6 +96,9 @@ class NodeConfig(BaseModel):
         'drop_oldest', description='which scan a full queue drops (counted)')
     odometry_wait_s: float = Field(0.5, ge=0, description='topic source: how long a scan '
                                    'waits for odometry at its stamp before it is tracked')
+    label_encoding: Literal['semantic_kitti', 'class'] = Field(
+        'semantic_kitti', description="a model with semantics: the clouds' uint32 label "
+        'field holds SemanticKITTI ids (lower 16 bits), or class indices 0-19')
     min_points: int = Field(100, ge=1, description='clouds with fewer points are skipped')
     max_points: int = Field(2_000_000, ge=1, description='clouds claiming more points '
                             '(width x height) are skipped before decoding')

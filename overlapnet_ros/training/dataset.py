@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 from overlapnet_ros.core.geometry.poses import wrap_deg
-from overlapnet_ros.core.images.channels import CHANNEL_WIDTHS, EMPTY
+from overlapnet_ros.core.images.channels import (CHANNEL_WIDTHS, DEFAULT_CHANNELS, EMPTY,
+                                                 SemanticPCA)
+from overlapnet_ros.training.inputs import ScanInputs, semantic_table
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 from torch.utils.data import Dataset, DistributedSampler
@@ -132,29 +134,32 @@ class PairDataset(Dataset):
     Pairs of one or more prepared folders; item = dict of tensors.
 
     ``left`` / ``right``: (C, H, W) float32 current / reference inputs, ``overlap`` and
-    ``yaw_deg``: float32 labels, ``index``: int64 pair index. channels: expected input
-    channels (checked against each folder's meta.json).
+    ``yaw_deg``: float32 labels, ``index``: int64 pair index. channels: the model's input
+    channels, taken from each folder's stored planes (``inputs.ScanInputs``; default: the
+    default model's); semantic_pca: needed for the ``semantic`` channel.
     """
 
     def __init__(self, folders, channels=None, augment: AugmentConfig | None = None,
-                 seed: int = 0, max_pairs: int | None = None):
+                 seed: int = 0, max_pairs: int | None = None,
+                 semantic_pca: SemanticPCA | None = None):
         self.folders = [Path(f) for f in folders]
         if not self.folders:
             raise ValueError('a pair data set needs at least one prepared folder')
         self.augment = augment
         self.seed = seed
         self.epoch = 0
-        sequence, pairs, overlap, yaw = [], [], [], []
+        self.table = None if semantic_pca is None else semantic_table(semantic_pca)
+        sequence, pairs, overlap, yaw, self.stored = [], [], [], [], []
         for number, folder in enumerate(self.folders):
             if not is_prepared(folder):
                 raise FileNotFoundError(f'{folder}: not a prepared pair folder '
                                         '(inputs.npy, pairs.npz, meta.json)')
             meta = json.loads((folder / 'meta.json').read_text())
-            found = tuple(meta['channels'])
-            if channels is not None and found != tuple(channels):
-                raise ValueError(f'{folder}: prepared with channels {list(found)}, but the '
-                                 f'model uses {list(channels)}')
-            channels = found
+            self.stored.append(tuple(meta['channels']))
+            channels = tuple(channels or DEFAULT_CHANNELS)
+            if 'semantic' in channels and self.table is None:
+                raise ValueError('a model with the semantic channel needs its semantic_pca')
+            self._open(number, channels)  # fails early on planes the folder lacks
             data = np.load(folder / 'pairs.npz')
             sequence.append(np.full(len(data['pairs']), number))
             pairs.append(data['pairs'].astype(np.int64))
@@ -181,10 +186,17 @@ class PairDataset(Dataset):
         state['_inputs'] = None
         return state
 
-    def inputs(self, number: int) -> np.ndarray:
-        """Return the (S, C, H, W) float16 memory map of folder ``number``."""
+    def _open(self, number: int, channels) -> ScanInputs:
+        folder = self.folders[number]
+        classes = folder / 'classes.npy'
+        return ScanInputs(np.load(folder / 'inputs.npy', mmap_mode='r'), self.stored[number],
+                          channels, np.load(classes, mmap_mode='r') if classes.is_file()
+                          else None, self.table, where=str(folder))
+
+    def inputs(self, number: int) -> ScanInputs:
+        """Return the (S, C, H, W) model inputs of folder ``number`` (memory mapped)."""
         if self._inputs is None:
-            self._inputs = [np.load(f / 'inputs.npy', mmap_mode='r') for f in self.folders]
+            self._inputs = [self._open(n, self.channels) for n in range(len(self.folders))]
         return self._inputs[number]
 
     def set_epoch(self, epoch: int):

@@ -1,8 +1,11 @@
 """
 Training data of one sequence: the network input of every scan and labelled scan pairs.
 
-``prepare_sequence`` writes a folder with ``inputs.npy`` ((S, C, H, W) float16, memory
-mapped at training time), ``poses.npy`` ((S, 4, 4)), ``pairs.npz`` (``pairs`` (M, 2)
+``prepare_sequence`` writes a folder with ``inputs.npy`` ((S, P, H, W) float16, memory
+mapped at training time: range, normal and intensity planes, of which a model takes the
+channels it uses, ``inputs.ScanInputs``), for a sequence with semantic labels
+``classes.npy`` ((S, H, W) uint8 class of each pixel's point), ``poses.npy`` ((S, 4, 4)),
+``pairs.npz`` (``pairs`` (M, 2)
 current/reference indices, ``overlap`` (M,), ``yaw_deg`` (M,), ``kind`` (M,): 0 near, 1 far,
 2 hard negative) and ``meta.json``. Pairs:
 
@@ -21,9 +24,11 @@ from pathlib import Path
 
 import numpy as np
 from overlapnet_ros.core.geometry.poses import relative_yaw_deg
-from overlapnet_ros.core.images.channels import stack_channels
+from overlapnet_ros.core.images.channels import pixel_owner, stack_channels
 from overlapnet_ros.core.images.ground_truth import GroundTruthConfig, sequence_pair_overlaps
 from overlapnet_ros.core.images.projection import project, ProjectionConfig
+from overlapnet_ros.core.images.semantics import EMPTY_CLASS, label_classes, labelled_scan
+from overlapnet_ros.training.inputs import STORED_CHANNELS
 from pydantic import BaseModel, ConfigDict, Field
 from tqdm import tqdm
 
@@ -122,7 +127,15 @@ def hard_negatives(descriptors: np.ndarray, poses: np.ndarray, count: int, per_s
     return np.asarray(pairs, np.int64).reshape(-1, 2)[:count]
 
 
-def prepare_sequence(sequence, out_dir, channels=('range', 'normal'),
+def class_image(points: np.ndarray, labels: np.ndarray, projection: ProjectionConfig):
+    """(H, W) uint8 class (0-19) of the point each pixel keeps, EMPTY_CLASS where none."""
+    owner = pixel_owner(points, projection)
+    image = np.full(owner.shape, EMPTY_CLASS, np.uint8)
+    image[owner >= 0] = label_classes(labels)[owner[owner >= 0]]
+    return image
+
+
+def prepare_sequence(sequence, out_dir, channels=STORED_CHANNELS,
                      sampling: PairSamplingConfig | None = None,
                      projection: ProjectionConfig | None = None,
                      ground_truth: GroundTruthConfig | None = None, workers: int = 1) -> Path:
@@ -136,12 +149,24 @@ def prepare_sequence(sequence, out_dir, channels=('range', 'normal'),
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(sampling.seed)
     n = len(sequence)
-    first = stack_channels(project(sequence[0], projection), channels)
+    if 'semantic' in channels:
+        raise ValueError('the semantic channel is not stored: classes.npy holds the labels')
+    points, labels = labelled_scan(sequence, 0)
+    first = stack_channels(project(points, projection), channels)
     inputs = np.lib.format.open_memmap(out / 'inputs.npy', mode='w+', dtype=np.float16,
                                        shape=(n,) + first.shape)
+    classes = None if labels is None else np.lib.format.open_memmap(
+        out / 'classes.npy', mode='w+', dtype=np.uint8, shape=(n,) + first.shape[1:])
     for i in tqdm(range(n), desc='inputs', unit='scan'):
-        inputs[i] = stack_channels(project(sequence[i], projection), channels)
+        points, labels = labelled_scan(sequence, i)
+        inputs[i] = stack_channels(project(points, projection), channels)
+        if classes is not None:
+            if labels is None:
+                raise ValueError(f'scan {i} has no labels, unlike scan 0')
+            classes[i] = class_image(points, labels, projection)
     inputs.flush()
+    if classes is not None:
+        classes.flush()
 
     np.save(out / 'poses.npy', np.asarray(sequence.poses, np.float64))
     pairs = candidate_pairs(sequence.poses, sampling, rng)
@@ -166,7 +191,8 @@ def prepare_sequence(sequence, out_dir, channels=('range', 'normal'),
     np.savez_compressed(out / 'pairs.npz', pairs=pairs, overlap=overlap.astype(np.float32),
                         yaw_deg=yaw.astype(np.float32), kind=kind)
     histogram = np.histogram(overlap, bins=sampling.n_bins, range=(0, 1))[0]
-    meta = {'scans': n, 'channels': list(channels), 'pairs': len(pairs),
+    meta = {'scans': n, 'channels': list(channels), 'labelled': classes is not None,
+            'pairs': len(pairs),
             'pairs_by_kind': {'near': len(keep), 'far': len(far), 'hard_negative': len(hard)},
             'revisit_pairs': int((pairs[:len(keep), 0] - pairs[:len(keep), 1]
                                   >= sampling.revisit_gap).sum()),

@@ -23,6 +23,7 @@ from overlapnet_ros.training import distributed
 from overlapnet_ros.training.cache import prepare_all
 from overlapnet_ros.training.config import TrainConfig, write_config
 from overlapnet_ros.training.dataset import PairDataset, PairSampler
+from overlapnet_ros.training.inputs import fit_semantic_pca, STORED_CHANNELS, widen_input
 from overlapnet_ros.training.retrieval import retrieval_metrics
 from overlapnet_ros.training.step import PairForward, train_step
 from overlapnet_ros.training.validation import score, validate
@@ -105,19 +106,28 @@ class Trainer:
             raise ValueError(f'validation sequences must differ from training ones: {overlap}')
         cache = Path(cfg.data.cache_dir) if cfg.data.cache_dir else self.run_dir / 'cache'
         projection = ProjectionConfig(height=cfg.model.height, width=cfg.model.width)
-        args = (cache, cfg.model.channels, cfg.data.sampling, projection)
+        args = (cache, STORED_CHANNELS, cfg.data.sampling, projection)
         workers = {'workers': cfg.data.prepare_workers}
         if self.ctx.is_main:  # rank 0 prepares, the others then find the finished cache
             prepare_all(cfg.data.train, *args, **workers)
             prepare_all(cfg.data.val, *args, cfg.data.retrieval, **workers)
         distributed.barrier(self.ctx)
-        train = PairDataset(prepare_all(cfg.data.train, *args), cfg.model.channels,
-                            cfg.data.augment, seed=cfg.runtime.seed)
+        folders = prepare_all(cfg.data.train, *args)
+        if 'semantic' in cfg.model.channels and cfg.model.semantic_pca is None:
+            # fitted once on the training data, then part of the model (and its checkpoint)
+            pca = fit_semantic_pca(folders, seed=cfg.runtime.seed)
+            self.config = cfg = cfg.model_copy(update={
+                'model': cfg.model.model_copy(update={'semantic_pca': pca})})
+            if self.ctx.is_main:
+                write_config(cfg, self.run_dir / 'config.yaml')
+        pca = cfg.model.semantic_pca
+        train = PairDataset(folders, cfg.model.channels, cfg.data.augment,
+                            seed=cfg.runtime.seed, semantic_pca=pca)
         val = None
         if cfg.data.val:
             val = PairDataset(prepare_all(cfg.data.val, *args, cfg.data.retrieval),
                               cfg.model.channels, seed=cfg.runtime.seed,
-                              max_pairs=cfg.data.val_max_pairs)
+                              max_pairs=cfg.data.val_max_pairs, semantic_pca=pca)
         return train, val
 
     def _model(self) -> OverlapNet:
@@ -127,14 +137,19 @@ class Trainer:
         if source is not None:
             payload = read_checkpoint(source)
             stored = ModelConfig.model_validate(payload['config'])
-            # a network without the descriptor head may start one: the head is initialised
-            added = (not self.resume and stored.descriptor_dim == 0
-                     and stored.model_copy(update={'descriptor_dim': self.config.model.
-                                                   descriptor_dim}) == self.config.model)
-            if stored != self.config.model and not added:
+            wanted = self.config.model
+            # A network may start a descriptor head (initialised) or take more input
+            # channels (their first-layer weights start at zero: the same function at first).
+            grown = {'descriptor_dim': wanted.descriptor_dim, 'channels': wanted.channels,
+                     'semantic_pca': wanted.semantic_pca}
+            added = (not self.resume and stored.descriptor_dim in (0, wanted.descriptor_dim)
+                     and set(stored.channels) <= set(wanted.channels)
+                     and stored.model_copy(update=grown) == wanted)
+            if stored != wanted and not added:
                 raise ValueError(f'{source}: its model config {payload["config"]} differs '
-                                 f'from the training config {self.config.model.model_dump()}')
-            missing, _ = model.load_state_dict(payload['state_dict'], strict=not added)
+                                 f'from the training config {wanted.model_dump()}')
+            weights = widen_input(payload['state_dict'], stored.channels, wanted.channels)
+            missing, _ = model.load_state_dict(weights, strict=not added)
             if added and any(not key.startswith('descriptor_head.') for key in missing):
                 raise ValueError(f'{source}: weights miss {missing}')
         for name, parameter in model.named_parameters():

@@ -116,17 +116,25 @@ class LoopDetector:
                          'gated': 0, 'evaluated': 0, 'loops': 0, 'rejected': 0}
         self._lock = threading.Lock()  # the cache and stored clouds: tracker vs search
 
-    def embed(self, points: np.ndarray, stamp: float,
-              point_times: np.ndarray | None = None) -> EmbeddedScan:
+    @property
+    def needs_semantics(self) -> bool:
+        """Whether the model's input has the semantic channel (``embed`` needs semantics)."""
+        return 'semantic' in self.model_config.channels
+
+    def embed(self, points: np.ndarray, stamp: float, point_times: np.ndarray | None = None,
+              semantics: np.ndarray | None = None) -> EmbeddedScan:
         """
         Images and leg embedding of one (N, 4) scan; cheap enough for the intake thread.
 
         point_times: (N,) per-point times in [0, 1], used by the odometry when it deskews.
+        semantics: (N, K) class probabilities or (N,) class indices
+        (``semantics.point_semantics``), for a model with the semantic channel.
         """
         from overlapnet_ros.core.images.channels import scan_input
         start = time.perf_counter()
         self.stamps.check(float(stamp))  # ScanRefused: never reaches odometry or cache
-        image = scan_input(points, self.model_config, projection=self.config.projection)
+        image = scan_input(points, self.model_config, semantics if self.needs_semantics
+                           else None, projection=self.config.projection)
         feature = self.heads.embed(image)
         descriptor = self.heads.describe(feature)
         index = self.n_offered

@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, model_validator
 
 ChannelName = Literal['range', 'normal', 'intensity', 'semantic']
 CHANNEL_WIDTHS = {'range': 1, 'normal': 3, 'intensity': 1, 'semantic': 3}
+DEFAULT_CHANNELS = ('range', 'normal')  # the geometric default model's input
 EMPTY = -1.0
 
 
@@ -92,13 +93,26 @@ def semantic_image(points: np.ndarray, probabilities: np.ndarray, pca: SemanticP
     """
     Project per-point class probabilities (N, K) to a (H, W, 3) float32 image, -1 where empty.
 
-    K > 3 needs ``pca``; K == 3 without one is taken as already reduced.
+    K > 3 needs ``pca``; K == 3 without one is taken as already reduced. (N,) integer class
+    indices (0 to K-1) count as one-hot probabilities and need ``pca``.
     """
-    probabilities = np.asarray(probabilities, dtype=np.float32)
-    if probabilities.ndim != 2 or len(probabilities) != len(points):
+    probabilities = np.asarray(probabilities)
+    if probabilities.ndim == 1 and np.issubdtype(probabilities.dtype, np.integer):
+        if pca is None:
+            raise ValueError('class indices need a semantic PCA (ModelConfig.semantic_pca)')
+        n_classes = len(pca.mean)
+        if len(probabilities) and (probabilities.min() < 0 or probabilities.max() >= n_classes):
+            raise ValueError(f'class indices must lie in 0-{n_classes - 1}, got '
+                             f'{probabilities.min()}-{probabilities.max()}')
+        probabilities = probabilities.astype(np.int64)
+    else:
+        probabilities = probabilities.astype(np.float32)
+    if probabilities.ndim not in (1, 2) or len(probabilities) != len(points):
         raise ValueError(f'class probabilities must be (N, K) with N = {len(points)} points, '
                          f'got shape {probabilities.shape}')
-    if pca is not None:
+    if probabilities.ndim == 1:  # one-hot: the PCA of each class, looked up
+        reduced = pca.transform(np.eye(len(pca.mean)))[probabilities]
+    elif pca is not None:
         reduced = pca.transform(probabilities)
     elif probabilities.shape[1] == 3:
         reduced = probabilities

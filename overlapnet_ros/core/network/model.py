@@ -17,7 +17,8 @@ also ``describe(features) -> (B, D)``, the global descriptor (``descriptor.py``)
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.images.channels import ChannelName, input_channel_count, SemanticPCA
+from overlapnet_ros.core.images.channels import (ChannelName, DEFAULT_CHANNELS,
+                                                 input_channel_count, SemanticPCA)
 from overlapnet_ros.core.network import circular, paper
 from overlapnet_ros.core.network.descriptor import DescriptorHead
 from overlapnet_ros.core.network.yaw_bins import peak_bins, yaw_bin_to_deg
@@ -34,7 +35,7 @@ class ModelConfig(BaseModel):
     model_config = ConfigDict(extra='forbid', frozen=True)
 
     architecture: Architecture = 'circular'
-    channels: tuple[ChannelName, ...] = ('range', 'normal')
+    channels: tuple[ChannelName, ...] = DEFAULT_CHANNELS
     height: int = 64
     width: int = 900
     semantic_pca: SemanticPCA | None = None
