@@ -119,9 +119,9 @@ def spin_until(executor, predicate, timeout_s, what, process=None):
         executor.spin_once(timeout_sec=0.02)
 
 
-def cloud_message(points, stamp, frame_id='velodyne'):
-    """Build an rclpy PointCloud2 of (N, 4) x, y, z, intensity float32."""
-    encoded = encode_xyzi(points)
+def cloud_message(points, stamp, frame_id='velodyne', labels=None):
+    """Build an rclpy PointCloud2 of (N, 4) x, y, z, intensity float32 (+ uint32 label)."""
+    encoded = encode_xyzi(points, labels)
     msg = PointCloud2(height=encoded['height'], width=encoded['width'],
                       point_step=encoded['point_step'], row_step=encoded['row_step'],
                       is_bigendian=False, is_dense=True, data=encoded['data'])
@@ -605,6 +605,48 @@ def test_default_qos_and_sigterm(ros, tmp_path, random_weights):
             process.kill()
     assert code == 0, log
     assert '0 scans tracked, 0 searched' in log
+
+
+def test_an_all_cues_model_reads_labels_and_names_the_fields_clouds_lack(ros, tmp_path, kitti):
+    """Real SemanticKITTI-labelled clouds are searched; unlabelled ones are said once."""
+    from overlapnet_ros.core.images.channels import SemanticPCA
+    from overlapnet_ros.core.network.checkpoint import load_checkpoint
+    from overlapnet_ros.training.inputs import widen_input
+    geometric = load_checkpoint(shipped_model())
+    channels = ('range', 'normal', 'semantic', 'intensity')
+    pca = SemanticPCA.fit(np.eye(20)[np.arange(100) % 20])
+    wide = OverlapNet(geometric.config.model_copy(update={'channels': channels,
+                                                          'semantic_pca': pca}))
+    wide.load_state_dict(widen_input(geometric.state_dict(), geometric.config.channels,
+                                     channels))
+    weights = save_checkpoint(tmp_path / 'all_cues.pt', wide)
+    node, executor = ros
+    listener = Listener(node)
+    log_path = tmp_path / 'node.log'
+    process = start_node(log_path, f'weights:={weights}', 'exclude_recent:=2',
+                         'cloud_reliability:=reliable')
+    try:
+        listener.wait_ready(executor, process)
+        for i in range(3):  # no label field: counted apart, not malformed
+            listener.publish_and_wait(executor, cloud_message(kitti[i], T0 + 0.1 * i),
+                                      'scans_missing_fields', process)
+        for i in range(6):
+            points, labels = kitti.labelled(i)
+            listener.publish_and_wait(executor, cloud_message(points, T0 + 1 + 0.1 * i,
+                                                              labels=labels),
+                                      'scans_tracked', process)
+        spin_until(executor, lambda: listener.count('scans_searched') == 6, 60,
+                   'six searches', process)
+        values = listener.values()
+        code, log = stop(process, log_path)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert code == 0, log
+    assert int(values['scans_missing_fields']) == 3 and int(values['scans_malformed']) == 0
+    assert int(values['heads_evaluated']) > 0
+    assert log.count('its clouds need the field(s)') == 1, log
+    assert 'label (integer) or probabilities' in log and "'intensity', 'x', 'y', 'z'" in log
 
 
 def flatten(tree, prefix=''):

@@ -91,7 +91,7 @@ def test_labels_survive_kitti_folders_and_bags(sim, tmp_path):
 
 
 def _cloud(points, **columns):
-    """A PointCloud2's fields and bytes: float32 x, y, z and the given (name: array)."""
+    """Decode a PointCloud2 of float32 x, y, z and the given (name: array) fields."""
     layout = [('x', '<f4'), ('y', '<f4'), ('z', '<f4')]
     layout += [(name, value.dtype.str, value.shape[1:]) for name, value in columns.items()]
     data = np.zeros(len(points), layout)

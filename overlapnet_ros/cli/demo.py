@@ -83,13 +83,13 @@ def _trajectories(run, sequence, out: Path):
 
 def run(args) -> int:
     """Simulate, replay into the nodes, score, report."""
-    from overlapnet_ros.core.network.checkpoint import default_weights_path
+    from overlapnet_ros.core.network.checkpoint import weights_path
     from overlapnet_ros.data.rosbag import write_sequence_bag
     from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
     from overlapnet_ros.ros.demo_run import run_nodes_on_bag
 
     start = time.perf_counter()
-    weights = Path(args.weights) if args.weights else default_weights_path()
+    weights = weights_path(args.weights)
     if not weights.is_file():
         raise FileNotFoundError(f'weights file not found: {weights}')
     out = Path(args.out)
@@ -185,7 +185,8 @@ def register(subparsers):
     parser.add_argument('--seed', type=int, default=0, help='simulator seed')
     parser.add_argument('--scans', type=int, help='number of scans (default: the route)')
     parser.add_argument('--rate', type=float, default=0.5, help='replay rate')
-    parser.add_argument('--weights', help='checkpoint (default: the shipped model)')
+    parser.add_argument('--weights', help='checkpoint or shipped model name, e.g. all_cues '
+                                          '(default: the shipped geometric model)')
     parser.add_argument('--exclude-recent', type=int, default=100)
     parser.add_argument('--max-candidates', type=int, default=10,
                         help='nearest gated candidates per query run through the heads')

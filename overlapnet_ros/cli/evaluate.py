@@ -106,7 +106,8 @@ def build_configs(args):
         name, _, path = item.partition('=')
         if not name or not path:
             raise ValueError(f'--compare takes NAME=CHECKPOINT, got {item!r}')
-        if not Path(path).is_file():
+        from overlapnet_ros.core.network.checkpoint import weights_path
+        if not weights_path(path).is_file():
             raise FileNotFoundError(f'--compare {name}: checkpoint not found: {path}')
         evaluation.setdefault('compare', {})[name] = path
     evaluation['progress'] = not args.quiet

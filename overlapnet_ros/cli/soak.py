@@ -34,7 +34,7 @@ class ThereAndBack:
 
 def run(args) -> int:
     """Prepare the bag, run the soak, print the summary."""
-    from overlapnet_ros.core.network.checkpoint import default_weights_path
+    from overlapnet_ros.core.network.checkpoint import weights_path
     from overlapnet_ros.ros.soak_run import soak
     out = Path(args.out)
     if out.exists():
@@ -47,7 +47,7 @@ def run(args) -> int:
         bag = out / 'bag'
         write_sequence_bag(ThereAndBack(SimulatedSequence(SimulatorConfig(seed=0))), bag,
                            storage='mcap')
-    weights = Path(args.weights) if args.weights else default_weights_path()
+    weights = weights_path(args.weights)
     params = {'weights': str(weights), 'cloud_reliability': 'reliable', 'threads': 1,
               'exclude_recent': 100, 'max_candidates': 10, 'verify_top': 1,
               'cache.max_entries': args.max_entries, 'diagnostics_period_s': 1.0}
@@ -69,6 +69,7 @@ def register(subparsers):
     parser.add_argument('--every', type=float, default=10.0, help='seconds between samples')
     parser.add_argument('--max-entries', type=int, default=2000,
                         help="the detector's cache.max_entries (its memory bound)")
-    parser.add_argument('--weights', help='checkpoint (default: the shipped model)')
+    parser.add_argument('--weights', help='checkpoint or shipped model name, e.g. all_cues '
+                                          '(default: the shipped geometric model)')
     parser.add_argument('--out', default='out/soak', help='output folder (replaced)')
     parser.set_defaults(run=run)

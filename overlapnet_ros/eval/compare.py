@@ -15,11 +15,11 @@ from overlapnet_ros.eval.scoring import detector_for_evaluation, score_sequence
 
 def score_compared(pipeline) -> dict:
     """Run one scoring pass per compared checkpoint; name -> ScoringPass with the prior."""
-    from overlapnet_ros.core.network.checkpoint import load_checkpoint
+    from overlapnet_ros.core.network.checkpoint import load_checkpoint, weights_path
     main, config = pipeline.scoring, pipeline.config
     passes = {}
     for name, weights in config.compare.items():
-        model = load_checkpoint(weights)
+        model = load_checkpoint(weights_path(weights))
         no_odometry = config.model_copy(update={'odometry': 'drift'})  # odometry: the main's
         detector, _ = detector_for_evaluation(pipeline.detector_config, no_odometry,
                                               pipeline.queries, model)

@@ -94,10 +94,10 @@ def detector_for_evaluation(detector_config, config: EvaluationConfig, queries, 
     selector is a ScoringSelector. Returns (detector, the DetectorConfig used).
     """
     from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
-    from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
+    from overlapnet_ros.core.network.checkpoint import load_checkpoint, weights_path
     detector_config = detector_config or DetectorConfig()
     if model is None:
-        model = load_checkpoint(detector_config.weights or default_weights_path())
+        model = load_checkpoint(weights_path(detector_config.weights))
     data = detector_config.model_dump(mode='json')
     data['keep_scores'] = True
     data['selector']['exclude_recent'] = config.exclude_recent

@@ -59,7 +59,8 @@ class DetectorConfig(BaseModel):
 
     model_config = ConfigDict(extra='forbid')
 
-    weights: str | None = Field(None, description='checkpoint; None: the shipped model')
+    weights: str | None = Field(None, description='checkpoint, or a shipped model: all_cues; '
+                                'None: the shipped default')
     device: Literal['cpu', 'cuda'] = 'cpu'
     threads: int = Field(0, ge=0, description="torch threads; 0 leaves torch's default")
     head_batch: int = Field(32, gt=0, description='candidates per head call')
@@ -86,7 +87,7 @@ class LoopDetector:
     """The pipeline with its state: odometry, feature cache, stored scans for ICP, counters."""
 
     def __init__(self, config: DetectorConfig | None = None, model=None):
-        from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
+        from overlapnet_ros.core.network.checkpoint import load_checkpoint, weights_path
         self.config = config or DetectorConfig()
         c = self.config
         if c.threads:
@@ -94,7 +95,7 @@ class LoopDetector:
         if c.device == 'cuda' and not torch.cuda.is_available():
             raise ValueError('device is cuda but no CUDA device is available')
         if model is None:
-            model = load_checkpoint(c.weights or default_weights_path())
+            model = load_checkpoint(weights_path(c.weights))
         self.model_config = model.config
         if (model.config.height, model.config.width) != (c.projection.height,
                                                          c.projection.width):

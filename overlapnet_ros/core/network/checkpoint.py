@@ -20,9 +20,26 @@ READABLE_VERSIONS = (1, 2, 3)
 _KEYS = {'state_dict', 'config', 'version'}
 
 
+# The shipped models (overlapnet_ros/models/, each with its model card), by name.
+SHIPPED_MODELS = {'default': 'default.pt', 'all_cues': 'all_cues.pt'}
+
+
 def default_weights_path() -> Path:
     """Return the shipped default model's path, ``overlapnet_ros/models/default.pt``."""
-    return Path(str(resources.files('overlapnet_ros'))) / 'models' / 'default.pt'
+    return weights_path(None)
+
+
+def weights_path(weights) -> Path:
+    """
+    Resolve a ``weights`` setting to a checkpoint path.
+
+    None or '' is the shipped default, a name of SHIPPED_MODELS (``all_cues``: depth,
+    normals, semantics, intensity) that model, anything else a path.
+    """
+    name = weights or 'default'
+    if name in SHIPPED_MODELS:
+        return Path(str(resources.files('overlapnet_ros'))) / 'models' / SHIPPED_MODELS[name]
+    return Path(weights)
 
 
 def save_checkpoint(path, model: OverlapNet, meta: dict | None = None,
