@@ -27,8 +27,11 @@ detector:
     min_points: 100                      # clouds with fewer valid points are skipped
     max_points: 2000000                  # clouds claiming more are skipped before decoding
     diagnostics_period_s: 1.0
+    label_encoding: semantic_kitti       # all_cues model: the label field holds SemanticKITTI
+                                         # ids (lower 16 bits) | class (indices 0-19)
     # Model and compute
-    weights: ''                          # '': overlapnet_ros/models/default.pt
+    weights: ''                          # '': overlapnet_ros/models/default.pt (geometric);
+                                         # all_cues: + semantics, intensity; or a .pt path
     device: cpu                          # cpu | cuda
     threads: 1                           # torch threads per call; 0: torch's default
     head_batch: 32                       # candidates per head call

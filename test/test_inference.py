@@ -180,48 +180,65 @@ def _turned(points, angle_deg):
     return turned, pose
 
 
+def _shipped_inputs(name, scans, labels):
+    """The shipped model ``name`` and the inputs of (N, 4) scans with their labels."""
+    from overlapnet_ros.core.images.semantics import label_classes
+    from overlapnet_ros.core.network.checkpoint import load_checkpoint, weights_path
+    model = load_checkpoint(weights_path(name))
+    semantic = 'semantic' in model.config.channels
+    return model, np.stack([scan_input(scan, model.config, label_classes(lab) if semantic
+                                       else None) for scan, lab in zip(scans, labels)])
+
+
+@pytest.mark.parametrize('name', ['default', 'all_cues'])
 @pytest.mark.parametrize('frame', [0, 9])
-def test_shipped_model_matches_a_real_scan_turned_all_round(kitti_dir, frame):
+def test_shipped_model_matches_a_real_scan_turned_all_round(kitti_dir, frame, name):
     """
-    The default model (simulator-trained) on a real KITTI scan turned to 24 headings.
+    A shipped model (simulator-trained) on a real KITTI scan turned to 24 headings.
 
     Each turned copy is projected again (15 deg is 37.5 columns: no exact roll) and matched
     against the scan as it was: the predicted yaw is the true relative yaw within 1 deg
     (a bin is 0.8 deg) at every heading, reverse (180 deg) included, and the overlap stays
-    within 0.05 of the scan's overlap with itself.
+    within 0.05 of the scan's overlap with itself. The all-cues model reads the scan's
+    SemanticKITTI labels (the same points, so the same labels, at every heading).
     """
     from overlapnet_ros.core.geometry.poses import relative_yaw_deg
-    from overlapnet_ros.core.network.checkpoint import load_checkpoint
-    model = load_checkpoint(default_weights_path())
-    fast = FastOverlapNet(model)
-    points = read_scan(kitti_dir / 'velodyne' / f'{frame:06d}.bin')
+    from overlapnet_ros.data.kitti import KittiSequence
+    points, labels = KittiSequence(kitti_dir).labelled(frame)
     angles = np.arange(24) * 15.0
     turned = [_turned(points, a) for a in angles]
-    features = fast.embed(np.stack([scan_input(cloud, model.config) for cloud, _ in turned]))
+    model, inputs = _shipped_inputs(name, [cloud for cloud, _ in turned], [labels] * 24)
+    fast = FastOverlapNet(model)
+    features = fast.embed(inputs)
     overlap, yaw = fast.overlap_and_yaw(features[0], features)
     expected = np.array([relative_yaw_deg(np.eye(4), pose) for _, pose in turned])
     error = np.abs(wrap_deg(yaw - expected))
-    print(f'\nframe {frame}: yaw error max {error.max():.2f} deg, overlap '
+    print(f'\n{name}, frame {frame}: yaw error max {error.max():.2f} deg, overlap '
           f'{overlap.min():.3f}-{overlap.max():.3f}')
     assert error.max() <= 1.0, dict(zip(angles, np.round(error, 2)))
     assert overlap[0] - overlap.min() <= 0.05, dict(zip(angles, np.round(overlap, 3)))
 
 
-def test_shipped_model_on_the_90_pairs_of_the_real_kitti_sample(kitti_dir):
-    """
-    Overlap and yaw of the default model on all ordered pairs of the 10 KITTI 00 scans.
+# Measured on the 90 pairs (MODEL_CARD.md, MODEL_CARD_all_cues.md); the bounds leave a margin:
+# (overlap MAE, correlation, yaw error mean, yaw error max).
+SAMPLE_BOUNDS = {'default': (0.12, 0.9, 1.0, 2.5), 'all_cues': (0.12, 0.9, 1.0, 2.5)}
 
-    Ground truth by eq. 3 (overlaps 0.49-0.83). Measured: MAE 0.099, correlation 0.957, yaw
-    error mean 0.54 / max 1.66 deg (MODEL_CARD.md); the bounds leave a small margin.
+
+@pytest.mark.parametrize('name', ['default', 'all_cues'])
+def test_shipped_model_on_the_90_pairs_of_the_real_kitti_sample(kitti_dir, name):
+    """
+    Overlap and yaw of a shipped model on all ordered pairs of the 10 KITTI 00 scans.
+
+    Ground truth by eq. 3 (overlaps 0.49-0.83); the all-cues model reads the scans'
+    SemanticKITTI ground-truth labels. Measured: see SAMPLE_BOUNDS and the model cards.
     """
     from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
-    from overlapnet_ros.core.network.checkpoint import load_checkpoint
     from overlapnet_ros.data.kitti import KittiSequence
-    model = load_checkpoint(default_weights_path())
-    fast = FastOverlapNet(model)
     sequence = KittiSequence(kitti_dir)
-    scans = [sequence[i] for i in range(len(sequence))]
-    features = fast.embed(np.stack([scan_input(scan, model.config) for scan in scans]))
+    scans, labels = zip(*(sequence.labelled(i) for i in range(len(sequence))))
+    model, inputs = _shipped_inputs(name, scans, labels)
+    fast = FastOverlapNet(model)
+    features = fast.embed(inputs)
     truth, predicted = [], []
     for i in range(len(scans)):
         overlap, yaw = fast.overlap_and_yaw(features[i], features)
@@ -234,7 +251,9 @@ def test_shipped_model_on_the_90_pairs_of_the_real_kitti_sample(kitti_dir):
     mae = np.abs(predicted[:, 0] - truth[:, 0]).mean()
     correlation = np.corrcoef(predicted[:, 0], truth[:, 0])[0, 1]
     yaw_error = np.abs(wrap_deg(predicted[:, 1] - truth[:, 1]))
-    print(f'\n{len(truth)} pairs: overlap MAE {mae:.3f}, correlation {correlation:.3f}, yaw '
-          f'error mean {yaw_error.mean():.2f} max {yaw_error.max():.2f} deg')
-    assert mae <= 0.12 and correlation >= 0.9
-    assert yaw_error.mean() <= 1.0 and yaw_error.max() <= 2.5
+    print(f'\n{name}: {len(truth)} pairs: overlap MAE {mae:.3f}, correlation '
+          f'{correlation:.3f}, yaw error mean {yaw_error.mean():.2f} max '
+          f'{yaw_error.max():.2f} deg')
+    max_mae, min_correlation, max_mean, max_max = SAMPLE_BOUNDS[name]
+    assert mae <= max_mae and correlation >= min_correlation
+    assert yaw_error.mean() <= max_mean and yaw_error.max() <= max_max
