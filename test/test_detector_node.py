@@ -611,14 +611,10 @@ def test_an_all_cues_model_reads_labels_and_names_the_fields_clouds_lack(ros, tm
     """Real SemanticKITTI-labelled clouds are searched; unlabelled ones are said once."""
     from overlapnet_ros.core.images.channels import SemanticPCA
     from overlapnet_ros.core.network.checkpoint import load_checkpoint
-    from overlapnet_ros.training.inputs import widen_input
-    geometric = load_checkpoint(shipped_model())
-    channels = ('range', 'normal', 'semantic', 'intensity')
+    from overlapnet_ros.training.inputs import widen_model
     pca = SemanticPCA.fit(np.eye(20)[np.arange(100) % 20])
-    wide = OverlapNet(geometric.config.model_copy(update={'channels': channels,
-                                                          'semantic_pca': pca}))
-    wide.load_state_dict(widen_input(geometric.state_dict(), geometric.config.channels,
-                                     channels))
+    wide = widen_model(load_checkpoint(shipped_model()),
+                       ('range', 'normal', 'semantic', 'intensity'), pca)
     weights = save_checkpoint(tmp_path / 'all_cues.pt', wide)
     node, executor = ros
     listener = Listener(node)

@@ -575,17 +575,11 @@ def test_compared_models_are_scored_on_the_same_queries_and_truth(loop_kitti, tm
     import torch
     from overlapnet_ros.core.images.channels import SemanticPCA
     from overlapnet_ros.core.network.checkpoint import load_checkpoint, save_checkpoint
-    from overlapnet_ros.core.network.model import OverlapNet
-    from overlapnet_ros.training.inputs import widen_input
+    from overlapnet_ros.training.inputs import widen_model
     folder, weights, settings = loop_kitti
-    geometric = load_checkpoint(weights)
     channels = ('range', 'normal', 'semantic', 'intensity')
     pca = SemanticPCA.fit(np.eye(20)[np.arange(100) % 20])
-    wide = OverlapNet(geometric.config.model_copy(update={'channels': channels,
-                                                          'semantic_pca': pca}))
-    wide.load_state_dict(widen_input(geometric.state_dict(), geometric.config.channels,
-                                     channels))
-    save_checkpoint(tmp_path / 'wide.pt', wide)
+    save_checkpoint(tmp_path / 'wide.pt', widen_model(load_checkpoint(weights), channels, pca))
     torch.set_num_threads(1)
     out = tmp_path / 'compare'
     assert evaluate([folder, '--out', out, '--weights', weights, '--config', settings,

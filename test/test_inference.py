@@ -181,7 +181,7 @@ def _turned(points, angle_deg):
 
 
 def _shipped_inputs(name, scans, labels):
-    """The shipped model ``name`` and the inputs of (N, 4) scans with their labels."""
+    """Load the shipped model ``name``; build the inputs of (N, 4) scans with their labels."""
     from overlapnet_ros.core.images.semantics import label_classes
     from overlapnet_ros.core.network.checkpoint import load_checkpoint, weights_path
     model = load_checkpoint(weights_path(name))

@@ -17,7 +17,7 @@ from overlapnet_ros.data.rosbag import BagSequence, write_sequence_bag
 from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
 from overlapnet_ros.ros.detector_messages import model_fields
 from overlapnet_ros.training.inputs import fit_semantic_pca, ScanInputs, semantic_table
-from overlapnet_ros.training.inputs import STORED_CHANNELS, widen_input
+from overlapnet_ros.training.inputs import STORED_CHANNELS, widen_input, widen_model
 from overlapnet_ros.training.pairs import PairSamplingConfig, prepare_sequence
 import pytest
 import torch
@@ -213,6 +213,8 @@ def test_a_widened_network_computes_what_the_geometric_one_did(kitti_dir):
     wide = OverlapNet(all_cues_config(pca)).eval()
     wide.load_state_dict(widen_input(geometric.state_dict(), geometric.config.channels,
                                      ALL_CUES))
+    assert all(torch.equal(a, b) for a, b in zip(
+        wide.state_dict().values(), widen_model(geometric, ALL_CUES, pca).state_dict().values()))
     kitti = KittiSequence(kitti_dir)
     scans = [kitti.labelled(i) for i in (0, 5)]
     narrow_in = np.stack([scan_input(p, geometric.config) for p, _ in scans])

@@ -49,6 +49,19 @@ def widen_input(state_dict: dict, stored, channels) -> dict:
     return {**state_dict, first: out}
 
 
+def widen_model(model, channels, semantic_pca: SemanticPCA | None = None):
+    """
+    Return a copy of an OverlapNet that takes ``channels`` (a superset of its own).
+
+    It computes what ``model`` does on the shared channels (``widen_input``) until trained.
+    """
+    from overlapnet_ros.core.network.model import OverlapNet
+    wide = OverlapNet(model.config.model_copy(update={'channels': tuple(channels),
+                                                      'semantic_pca': semantic_pca}))
+    wide.load_state_dict(widen_input(model.state_dict(), model.config.channels, channels))
+    return wide
+
+
 def fit_semantic_pca(folders, pixels: int = 200_000, seed: int = 0) -> SemanticPCA:
     """Fit the semantic PCA on one-hot classes of ``pixels`` random labelled training pixels."""
     rng = np.random.default_rng(seed)
