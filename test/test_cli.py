@@ -225,6 +225,26 @@ def test_infer_on_real_kitti_scans_with_the_shipped_model(kitti_dir, tmp_path):
     assert f'scan file not found: {tmp_path / "nope.bin"}' in missing.stderr
 
 
+def test_infer_with_the_all_cues_model_reads_semantickitti_labels(kitti_dir):
+    velodyne, labels = kitti_dir / 'velodyne', kitti_dir / 'labels'
+    results = {}
+    for far in (1, 9):
+        run = overlapnet('infer', velodyne / '000000.bin', velodyne / f'00000{far}.bin',
+                         '--weights', 'all_cues', '--labels', labels / '000000.label',
+                         labels / f'00000{far}.label')
+        assert run.returncode == 0, run.stderr
+        results[far] = json.loads(run.stdout)
+    assert results[9]['overlap'] < results[1]['overlap'] - 0.2
+    assert abs(results[1]['yaw_deg']) <= 2.0
+    bare = overlapnet('infer', velodyne / '000000.bin', velodyne / '000001.bin', '--weights',
+                      'all_cues')
+    assert bare.returncode == 2 and "uses channel 'semantic'" in bare.stderr
+    wrong = overlapnet('infer', velodyne / '000000.bin', velodyne / '000001.bin', '--weights',
+                       'all_cues', '--labels', labels / '000001.label', labels / '000001.label')
+    assert wrong.returncode == 2 and '000001.label: ' in wrong.stderr and 'labels for a scan' \
+        in wrong.stderr
+
+
 def test_convert_keras_names_what_is_wrong_with_the_file(tmp_path):
     """A real conversion is test_keras_weights.py (it builds a full Keras file)."""
     import h5py

@@ -2,15 +2,15 @@
 Other models scored in the same evaluation run as the main one (``EvaluationConfig.compare``).
 
 Each compared checkpoint gets its own scoring pass over the same scans and queries, with
-the same candidates, the main pass's odometry (so the prior gate is the same) and, for a
-model with the semantic channel, the sequence's labels. Its rankings join the main ones
-as ``<method>@<name>`` (e.g. ``ours_no_prior@allcues``), scored against the same ground
-truth; its yaw errors and overlap error are taken over the same true-loop pairs.
+exactly the main pass's candidates, the main pass's odometry (so the prior gate is the
+same) and, for a model with the semantic channel, the sequence's labels. Its rankings join
+the main ones as ``<method>@<name>`` (e.g. ``ours_no_prior@all_cues``), scored against the
+same ground truth; its yaw errors and overlap error are taken over the same pairs.
 """
 
 import numpy as np
 from overlapnet_ros.eval.ranking import add_prior, rank_ours, rank_two_stage
-from overlapnet_ros.eval.scoring import detector_for_evaluation, score_sequence
+from overlapnet_ros.eval.scoring import detector_for_evaluation, score_sequence, ScoringSelector
 
 
 def score_compared(pipeline) -> dict:
@@ -23,6 +23,11 @@ def score_compared(pipeline) -> dict:
         no_odometry = config.model_copy(update={'odometry': 'drift'})  # odometry: the main's
         detector, _ = detector_for_evaluation(pipeline.detector_config, no_odometry,
                                               pipeline.queries, model)
+        # Exactly the main pass's candidates: its cache may lack scans the odometry refused,
+        # which would thin the databases differently.
+        detector.selector = ScoringSelector(
+            config.exclude_recent, pipeline.queries,
+            fixed={int(q): c for q, c in zip(main.queries, main.candidates)})
         scoring = score_sequence(detector, pipeline.sequence, pipeline.queries, {},
                                  config.progress)
         detector.close()

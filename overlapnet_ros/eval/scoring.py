@@ -52,19 +52,30 @@ class ScoringSelector:
     The detector's selector during evaluation: no gate, an optionally thinned database.
 
     Only queries get candidates (every eligible scan, or every k-th by scan index so that at
-    most ``max_candidates`` remain); ``rank`` returns nothing, so the pass runs no ICP; the
-    evaluator ranks the kept scores itself, with and without the gate.
+    most ``max_candidates`` remain; or, with ``fixed``, query -> the scan indices another
+    pass scored); ``rank`` returns nothing, so the pass runs no ICP; the evaluator ranks the
+    kept scores itself, with and without the gate.
     """
 
-    def __init__(self, exclude_recent: int, queries, max_candidates: int | None = None):
+    def __init__(self, exclude_recent: int, queries, max_candidates: int | None = None,
+                 fixed: dict | None = None):
         self.config = SelectorConfig(exclude_recent=exclude_recent, gate='none')
         self.queries = {int(q) for q in queries}
         self.max_candidates = max_candidates
+        self.fixed = fixed
 
     def gate(self, cache, query_scan_index: int, query_pose=None, query_cov=None) -> Gate:
         """Rows of all eligible cache entries of a query, oldest first (none for non-queries)."""
         if query_scan_index not in self.queries:
             return Gate(np.zeros(0, np.int64), np.zeros(0))
+        if self.fixed is not None:  # the same candidates as another pass, in its order
+            wanted = np.asarray(self.fixed[query_scan_index], np.int64)
+            rows = np.flatnonzero(np.isin(cache.scan_indices, wanted))
+            rows = rows[np.argsort(cache.scan_indices[rows], kind='stable')]
+            if len(rows) != len(wanted):
+                raise ValueError(f'query {query_scan_index}: {len(wanted) - len(rows)} of the '
+                                 'candidates to score are not cached')
+            return Gate(rows, np.full(len(rows), np.nan))
         rows = gate_candidates(self.config, query_scan_index, cache.scan_indices).rows
         rows = rows[np.argsort(cache.scan_indices[rows], kind='stable')]
         if self.max_candidates and len(rows) > self.max_candidates:

@@ -162,6 +162,7 @@ def scan_input(points: np.ndarray, config, probabilities: np.ndarray | None = No
     semantic = None
     if 'semantic' in config.channels:
         if probabilities is None:
-            raise ValueError("the model uses channel 'semantic': pass per-point probabilities")
+            raise ValueError("the model uses channel 'semantic': pass per-point class "
+                             'probabilities or labels')
         semantic = semantic_image(points, probabilities, config.semantic_pca, projection)
     return stack_channels(project(points, projection), config.channels, semantic)
