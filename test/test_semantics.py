@@ -90,6 +90,16 @@ def test_labels_survive_kitti_folders_and_bags(sim, tmp_path):
         kitti.labelled(0)
 
 
+def test_the_demo_bag_carries_the_labels_an_all_cues_model_needs(sim, tmp_path):
+    from overlapnet_ros.cli.demo import _Recorded
+    recorded = _Recorded(sim)
+    write_sequence_bag(recorded, tmp_path / 'demo_bag', progress=False)
+    bag = BagSequence(tmp_path / 'demo_bag')
+    for i in range(len(sim)):
+        np.testing.assert_array_equal(bag.labelled(i)[1], sim.labelled(i)[1])
+        np.testing.assert_array_equal(recorded[i], sim[i])
+
+
 def _cloud(points, **columns):
     """Decode a PointCloud2 of float32 x, y, z and the given (name: array) fields."""
     layout = [('x', '<f4'), ('y', '<f4'), ('z', '<f4')]

@@ -17,19 +17,29 @@ from tqdm import tqdm
 
 
 class _Recorded:
-    """A sequence whose scans are kept in memory as they are first read (for ground truth)."""
+    """
+    A simulated sequence whose scans are kept in memory as first read (for ground truth).
+
+    Their semantic ids are kept too (uint16: the simulator's instance bits are 0), so the bag
+    carries the label field an all-cues model needs.
+    """
 
     def __init__(self, sequence):
-        self.sequence, self.scans = sequence, {}
+        self.sequence, self.scans, self.labels = sequence, {}, {}
         self.poses, self.timestamps = sequence.poses, sequence.timestamps
 
     def __len__(self):
         return len(self.sequence)
 
     def __getitem__(self, index):
+        return self.labelled(index)[0]
+
+    def labelled(self, index):
+        """Return scan ``index`` and its SemanticKITTI labels (uint32)."""
         if index not in self.scans:
-            self.scans[index] = self.sequence[index]
-        return self.scans[index]
+            points, labels = self.sequence.labelled(index)
+            self.scans[index], self.labels[index] = points, labels.astype(np.uint16)
+        return self.scans[index], self.labels[index].astype(np.uint32)
 
 
 def _true_loop_queries(sequence, exclude_recent: int, radius_m: float) -> tuple:
