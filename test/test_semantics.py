@@ -98,6 +98,8 @@ def test_the_demo_bag_carries_the_labels_an_all_cues_model_needs(sim, tmp_path):
     for i in range(len(sim)):
         np.testing.assert_array_equal(bag.labelled(i)[1], sim.labelled(i)[1])
         np.testing.assert_array_equal(recorded[i], sim[i])
+    write_sequence_bag(recorded, tmp_path / 'geometric_bag', progress=False, labels=False)
+    assert BagSequence(tmp_path / 'geometric_bag').labelled(0)[1] is None
 
 
 def _cloud(points, **columns):

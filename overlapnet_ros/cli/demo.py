@@ -93,7 +93,7 @@ def _trajectories(run, sequence, out: Path):
 
 def run(args) -> int:
     """Simulate, replay into the nodes, score, report."""
-    from overlapnet_ros.core.network.checkpoint import weights_path
+    from overlapnet_ros.core.network.checkpoint import read_checkpoint, weights_path
     from overlapnet_ros.data.rosbag import write_sequence_bag
     from overlapnet_ros.data.simulator import SimulatedSequence, SimulatorConfig
     from overlapnet_ros.ros.demo_run import run_nodes_on_bag
@@ -111,7 +111,10 @@ def run(args) -> int:
     simulated.plot_map(out / 'map.png')
     sequence = _Recorded(simulated)
     print(f'[1/5] synthetic town, seed {args.seed}: {len(sequence)} scans; writing the rosbag2')
-    write_sequence_bag(sequence, out / 'bag', storage='mcap')
+    # Labels only for a model that reads them: clouds stay 20 % smaller, as the bags that the
+    # README's demo numbers were measured with.
+    semantic = 'semantic' in read_checkpoint(weights)['config']['channels']
+    write_sequence_bag(sequence, out / 'bag', storage='mcap', labels=semantic)
 
     truth_queries, _, _ = _true_loop_queries(sequence, args.exclude_recent, args.radius)
     print(f'[2/5] ground truth: {len(truth_queries)} scans revisit a place seen >= '

@@ -91,11 +91,12 @@ def stamp_of(msg) -> float:
 
 def write_sequence_bag(sequence, out_path, storage: str = 'mcap', points_topic='/points',
                        ground_truth_topic='/ground_truth', frame_id='velodyne',
-                       progress: bool = True) -> Path:
+                       progress: bool = True, labels: bool = True) -> Path:
     """
     Write a dataset-contract sequence (scans, ``poses``, ``timestamps``) as a rosbag2.
 
-    A sequence with semantic labels (``labelled``) gets them as a uint32 ``label`` field.
+    A sequence with semantic labels (``labelled``) gets them as a uint32 ``label`` field,
+    unless ``labels`` is False (clouds 20 % smaller, for a geometric model).
     storage: ``'mcap'`` or ``'sqlite3'``. The bag folder must not exist yet.
     """
     if storage not in STORAGES:
@@ -111,8 +112,8 @@ def write_sequence_bag(sequence, out_path, storage: str = 'mcap', points_topic='
         for i in tqdm(range(len(sequence)), desc='rosbag2', unit='scan', disable=not progress):
             stamp = float(sequence.timestamps[i])
             stamp_ns = int(round(stamp * 1e9))
-            points, labels = labelled_scan(sequence, i)
-            cloud = pointcloud2_message(points, stamp, frame_id, labels)
+            points, point_labels = labelled_scan(sequence, i) if labels else (sequence[i], None)
+            cloud = pointcloud2_message(points, stamp, frame_id, point_labels)
             writer.write(clouds, stamp_ns, TYPESTORE.serialize_cdr(cloud, POINTCLOUD2))
             if truth is not None:
                 odom = odometry_message(sequence.poses[i], stamp, child_frame_id=frame_id)
