@@ -22,7 +22,7 @@ STORED_CHANNELS = ('range', 'normal', 'intensity')  # what prepare_sequence writ
 def semantic_table(pca: SemanticPCA) -> np.ndarray:
     """(256, 3) float32: the semantic channel of each class index, -1 for EMPTY_CLASS."""
     table = np.full((256, 3), EMPTY, np.float32)
-    table[:N_CLASSES] = pca.transform(np.eye(N_CLASSES))
+    table[:N_CLASSES] = pca.class_table()
     return table
 
 

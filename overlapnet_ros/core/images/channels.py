@@ -66,6 +66,10 @@ class SemanticPCA(BaseModel):
         reduced = (probabilities - np.asarray(self.mean)) @ np.asarray(self.components).T
         return reduced.astype(np.float32)
 
+    def class_table(self) -> np.ndarray:
+        """Return (K, 3) float32: the reduced values of each one-hot class."""
+        return self.transform(np.eye(len(self.mean)))
+
 
 def pixel_owner(points: np.ndarray, config: ProjectionConfig) -> np.ndarray:
     """
@@ -111,7 +115,7 @@ def semantic_image(points: np.ndarray, probabilities: np.ndarray, pca: SemanticP
         raise ValueError(f'class probabilities must be (N, K) with N = {len(points)} points, '
                          f'got shape {probabilities.shape}')
     if probabilities.ndim == 1:  # one-hot: the PCA of each class, looked up
-        reduced = pca.transform(np.eye(len(pca.mean)))[probabilities]
+        reduced = pca.class_table()[probabilities]
     elif pca is not None:
         reduced = pca.transform(probabilities)
     elif probabilities.shape[1] == 3:
