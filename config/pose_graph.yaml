@@ -57,3 +57,8 @@ pose_graph:
     prior_sigmas: [0.001, 0.001, 0.001, 0.0001, 0.0001, 0.0001]
     min_sigma: 0.0001                      # floor on every factor's sigmas (m, rad)
     relinearize_threshold: 0.1
+    # A new session (another drive, a restarted odometry): its first node is tied to the last
+    # by a weak link only, until loops between the sessions place it (core/mapping/sessions.py)
+    session_gap_s: 30.0                    # no odometry for longer; 0: never
+    session_max_speed_mps: 60.0            # a faster odometry step (a reset); 0: never
+    session_link_sigmas: [30.0, 30.0, 30.0, 1.0, 1.0, 1.0]

@@ -187,7 +187,8 @@ def test_loops_wait_for_their_odometry_and_unknown_stamps_are_dropped():
     assert graph.add_loop(LoopClosure(0.3, 0.3, 0.8, 0, 0.9, rel, LOOP_COV)) == 'invalid'
     graph.add_odometry(0.4, se3(xyz=(1.0, 0, 0)), ODOMETRY_COV * 5)  # 0.31 goes to node 3
     assert graph.stats.as_dict() == {
-        'odometry_nodes': 5, 'loops_received': 6, 'loops_added': 3, 'loops_rejected': 0,
+        'odometry_nodes': 5, 'sessions': 1, 'loops_between_sessions': 0,
+        'loops_received': 6, 'loops_added': 3, 'loops_rejected': 0,
         'loops_dropped_unknown_stamp': 2, 'loops_invalid': 1, 'loops_pending': 0,
         'odometry_drift_steps': 1,  # the jump back from x = 2 m is no accumulated covariance
         'solver_failures': 0, 'loops_readmitted': 0}

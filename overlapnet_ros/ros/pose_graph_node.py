@@ -132,7 +132,7 @@ class PoseGraphNode(Node):
             # The core judges the covariance: NaN or zeros cost the drift model, not the pose.
             cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
             self.graph.add_odometry(stamp_to_seconds(msg.header.stamp),
-                                    pose_to_matrix(msg.pose.pose), cov)
+                                    pose_to_matrix(msg.pose.pose), cov, msg.header.frame_id)
         except Exception as error:  # a bad message must never stop the node
             self._log_notices()
             self._bad('odometry', error)

@@ -47,8 +47,19 @@ class PoseGraphConfig(BaseModel):
         "(GTSAM's default; 0.01 made the step after a loop 55 ms at 5,000 nodes, not 24)")
     max_pending_loops: int = Field(
         1000, gt=0, description='loops waiting for their odometry; oldest dropped beyond')
+    session_gap_s: float = Field(
+        30.0, ge=0, description='no odometry for longer starts a new session (sessions.py): '
+        'its first node is tied to the last by session_link_sigmas only; 0: never')
+    session_max_speed_mps: float = Field(
+        60.0, ge=0, description='an odometry step faster than this (a restarted odometry, '
+        'another drive) starts a new session too; 0: never')
+    session_link_sigmas: Sigmas6 = Field(
+        (30.0, 30.0, 30.0, 1.0, 1.0, 1.0), description='the weak link between sessions, '
+        'until loops between them place the new one (the first loops between two sessions '
+        'skip the chi-square gate: no odometry joins them; 1000 m made iSAM2 indeterminate '
+        'beside the 1 mm prior)')
 
-    @field_validator('odometry_sigmas', 'prior_sigmas')
+    @field_validator('odometry_sigmas', 'prior_sigmas', 'session_link_sigmas')
     @classmethod
     def _positive(cls, sigmas):
         if not all(np.isfinite(s) and s > 0 for s in sigmas):
@@ -66,6 +77,8 @@ class PoseGraphStats:
     """
 
     odometry_nodes: int = 0
+    sessions: int = 0  # chains of odometry (sessions.py); 1 once the first node is in
+    loops_between_sessions: int = 0  # of the active loops, those joining two sessions
     odometry_drift_steps: int = 0
     solver_failures: int = 0
     loops_received: int = 0

@@ -10,6 +10,8 @@ against loop noise + odometry-chain covariance before the loop enters (outliers.
 by default, the graph holds only the largest set of mutually consistent loops (PCM,
 consistency.py), or, with ``loop_consistency: none``, a chi-square test of every loop's
 residual after the update removes the worst offender while one fails (loop_upkeep.py).
+A message that starts a new session (another drive, a restarted odometry: sessions.py) is
+tied to the last node by a weak link only, until loops between the sessions place it.
 iSAM2 runs behind guarded_isam.py: an update it cannot solve leaves graph and estimate as
 they were; the loop is left out, an odometry step is retried with the drift
 model. What the user should know is in ``notices``.
@@ -37,6 +39,10 @@ from overlapnet_ros.core.mapping.nodes import OdometryNodes
 from overlapnet_ros.core.mapping.odometry_noise import (drift_covariance, message_covariance,
                                                         OdometryNoise)
 from overlapnet_ros.core.mapping.outliers import chi2_threshold, gate_chi2, Rejection
+from overlapnet_ros.core.mapping.sessions import session_break, Sessions
+
+# Extra iSAM2 iterations after the first loop between two sessions moves one of them.
+SETTLE_ITERATIONS = 20
 
 
 class PoseGraph(LoopUpkeep):
@@ -51,6 +57,7 @@ class PoseGraph(LoopUpkeep):
         self._isam = GuardedISAM2(params)
         self.chi2_threshold = chi2_threshold(self.config.outlier_quantile)
         self._nodes = OdometryNodes()
+        self.sessions = Sessions()
         self._latest = None  # gtsam.Pose3 estimate of the newest node
         self._loops: dict[int, LoopFactor] = {}  # active loop factors by iSAM2 factor index
         self._to_robust: list[int] = []  # Gaussian loop factors to swap on the next update
@@ -69,14 +76,17 @@ class PoseGraph(LoopUpkeep):
         """(N,) node stamps, seconds."""
         return self._nodes.stamps.copy()
 
-    def add_odometry(self, stamp: float, pose: np.ndarray, cov: Optional[np.ndarray] = None):
+    def add_odometry(self, stamp: float, pose: np.ndarray, cov: Optional[np.ndarray] = None,
+                     frame: str = ''):
         """
         Add the odometry pose (4, 4) at ``stamp`` (s) with its ROS-order covariance (6, 6).
 
         Returns the new node's index. A covariance that is missing, NaN or unusable in the
         configured mode does not lose the pose: its step takes the drift model (see
-        odometry_noise.py and ``notices``). Raises ValueError on a bad pose or a stamp that
-        does not increase, SolverError when iSAM2 cannot take the node (graph unchanged).
+        odometry_noise.py and ``notices``). frame: the message's frame id; a new one, a gap
+        or a jump starts a new session (sessions.py, told in ``notices``). Raises ValueError
+        on a bad pose or a stamp that does not increase, SolverError when iSAM2 cannot take
+        the node (graph unchanged).
         """
         pose = check_pose(pose, 'odometry pose')
         cov = message_covariance(cov)
@@ -84,9 +94,15 @@ class PoseGraph(LoopUpkeep):
         if not np.isfinite(stamp) or (k and stamp <= self._nodes.stamps[k - 1]):
             raise ValueError(f'odometry stamp {stamp} does not increase')
         body_cov = ros_to_tangent_covariance(cov, pose)
-        step_cov, drift, delta = None, False, None
+        step_cov, drift, delta, why = None, False, None, 'the first pose' if k == 0 else None
         if k:
             delta = lie.inverse(self._nodes.odometry(k - 1)) @ pose
+            why = session_break(stamp, pose, frame, self._nodes.stamps[k - 1],
+                                self._nodes.odometry(k - 1), self.sessions.frame, self.config)
+        if why and k:  # no odometry between the sessions: a weak link, until loops place it
+            step_cov = ros_to_tangent_covariance(
+                np.diag(np.square(self.config.session_link_sigmas)), delta)
+        elif k:
             step_cov, drift = self._noise.step(delta, cov, body_cov,
                                                self._nodes.body_covariance(k - 1))
         for first in (True, False):
@@ -101,6 +117,13 @@ class PoseGraph(LoopUpkeep):
                     raise
                 step_cov, drift = drift_covariance(delta, self.config), True
         self._nodes.add(stamp, pose, body_cov, step_cov)
+        self.sessions.frame = frame or self.sessions.frame
+        if why:
+            self.sessions.starts.append(k)
+            self.stats.sessions = len(self.sessions)
+            if k:
+                self.notices.append(f'session {self.stats.sessions} starts at {stamp:.3f} s: '
+                                    f'{why}; it is placed by the loops to earlier sessions')
         self.stats.odometry_nodes = len(self._nodes)
         self.stats.odometry_drift_steps += drift
         self._refresh()
@@ -201,7 +224,8 @@ class PoseGraph(LoopUpkeep):
 
     def _insert_loop(self, record, match, query):
         loop = LoopFactor.create(record, match, query, self.config.min_sigma)
-        if self.config.outlier_rejection:
+        # Between sessions no loop joins yet, no odometry says where the loop may land.
+        if self.config.outlier_rejection and self.sessions.gated(match, query):
             score = self._gate_chi2(loop)
             if score > self.chi2_threshold:
                 return self._reject(Rejection(record, 'gate', score))
@@ -211,8 +235,29 @@ class PoseGraph(LoopUpkeep):
             return 'rejected'
         if self.config.outlier_rejection and self._pcm is None:  # PCM: the clique decides
             self._prune()
+        self.stats.loops_between_sessions, placed = self.sessions.rejoin(self._loops.values())
+        if placed:  # a session placed by loops for the first time: let it get there
+            self._settle()
         # Identity, not index: a swap to the robust factor during pruning renumbers it.
         return 'added' if self._is_active(loop) else 'rejected'
+
+    def _settle(self):
+        """
+        Iterate iSAM2 until the newest pose stops moving (a session placed by its loops).
+
+        One update is one linear step from where the weak link left the session, which
+        may be hundreds of metres and a half turn away.
+        """
+        for _ in range(SETTLE_ITERATIONS):
+            before = self._latest
+            try:
+                self._update()
+            except SolverError as error:
+                self._failed('a session placed by a loop', error, 'estimate kept')
+                return
+            if before is not None and np.linalg.norm(
+                    before.localCoordinates(self._latest)) < 1e-4:
+                return
 
     def _update(self, graph=None, values=None, remove=()):
         """
