@@ -185,6 +185,30 @@ def test_max_candidates_keeps_the_nearest():
     np.testing.assert_array_equal(capped.rows, full.rows[:3])
 
 
+def test_max_candidates_caps_the_gated_and_leaves_other_sessions_to_the_shortlist():
+    # A restored cache (session 0) under a new session 1: the new drive is elsewhere in its
+    # own frame, so a cap that took the newest ungated rows would keep session 0's last
+    # scans, not the place the query revisits.
+    poses, cums = _loop_trajectory(200)
+    sessions = (np.arange(200) >= 100).astype(np.int64)
+    config = SelectorConfig(exclude_recent=10, max_candidates=3, descriptor_top_k=5)
+    gate = gate_candidates(config, 199, np.arange(200), poses[199], cums[199], poses, cums,
+                           sessions=sessions, query_session=1)
+    gated = np.isfinite(gate.mahalanobis)
+    assert gated.sum() <= 3 and set(gate.rows[~gated].tolist()) == set(range(100))
+    cache = FeatureCache((4, 6), descriptor_dim=8)
+    rng = np.random.default_rng(4)
+    descriptors = rng.normal(size=(200, 8))
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    for i, d in enumerate(descriptors):
+        cache.append(float(i), torch.rand(4, 6), scan_index=i, descriptor=d)
+    selector = CandidateSelector(config)
+    kept = gate.rows[selector.shortlist(cache, gate.rows, descriptors[20])]
+    assert len(kept) == 5 and 20 in kept  # found among all of session 0 by its descriptor
+    # Without a descriptor the cap holds for all: the gated nearest first.
+    assert np.array_equal(selector.shortlist(cache, gate.rows, None), np.arange(3))
+
+
 def test_ranking_modes():
     overlaps = np.array([0.9, 0.2, 0.5, 0.8, 0.35, 0.7])
     distances = np.array([2.5, 0.1, 1.0, 0.5, 0.2, np.nan])
@@ -252,7 +276,7 @@ def test_descriptor_shortlist_keeps_the_most_similar_and_survives_save_and_load(
     best = np.argsort(-(descriptors[rows] @ query))[:5]
     assert np.array_equal(kept, np.sort(best)) and rows[kept[0]] != rows[0]
     assert 7 in rows[kept]
-    # no descriptor, k 0, or fewer rows than k: every row
+    # no descriptor, k 0, or fewer rows than k: every row (no max_candidates)
     assert np.array_equal(selector.shortlist(cache, rows, None), np.arange(len(rows)))
     assert len(CandidateSelector(SelectorConfig(descriptor_top_k=0)).shortlist(
         cache, rows, query)) == len(rows)

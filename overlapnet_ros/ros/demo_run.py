@@ -6,7 +6,8 @@ Each node runs in its own process; this module collects what they publish.
 ``run_nodes_on_bag`` starts both nodes, waits for them, replays the bag with
 ``overlapnet replay``, waits for the detector's worker to drain, stops the nodes with
 SIGINT (the pose graph writes its trajectory then) and returns the loop records, the
-detector's odometry and its last diagnostics.
+detector's odometry and its last diagnostics. ``run_nodes_on_bags`` does the same for
+several bags, one detector run each (a restart in between) and one pose graph.
 """
 
 from contextlib import contextmanager
@@ -132,19 +133,47 @@ def node_environment() -> dict:
 def run_nodes_on_bag(bag: Path, out: Path, detector_params: dict, rate: float,
                      n_scans: int, drain_timeout_s: float = 120.0) -> dict:
     """Replay ``bag`` into the two nodes; returns loops, odometry, diagnostics, exit codes."""
+    return run_nodes_on_bags([(bag, n_scans)], out, detector_params, rate, drain_timeout_s)
+
+
+def run_nodes_on_bags(bags: list, out: Path, detector_params: dict, rate: float,
+                      drain_timeout_s: float = 120.0) -> dict:
+    """
+    Replay each (bag, n_scans) into a detector of its own, one after the other, and one pose graph.
+
+    The detector is stopped and started again between bags (with ``persistence_dir`` the
+    next run resumes from the last one's cache: a second session); the pose graph runs
+    throughout. Returns every run's loops and odometry, the last run's diagnostics, exit codes
+    (the worst detector run's) and, per bag, ``runs``: its diagnostics, exit code and
+    replay line.
+    """
     env = node_environment()
     with collecting() as collector:
-        return _replay_into_nodes(bag, out, detector_params, rate, n_scans, drain_timeout_s,
-                                  env, collector)
+        pose_graph = start_node('overlapnet_ros.ros.pose_graph_node',
+                                {'trajectory_out': str(out / 'pose_graph'),
+                                 'path_period_s': 2.0}, out / 'pose_graph.log', env)
+        runs = []
+        try:
+            for i, (bag, n_scans) in enumerate(bags):
+                log = out / ('detector.log' if len(bags) == 1 else f'detector_{i + 1}.log')
+                collector.diagnostics = {}  # the last run's say nothing about this one
+                runs.append(_replay_into_detector(bag, log, detector_params, rate, n_scans,
+                                                  drain_timeout_s, env, collector,
+                                                  pose_graph))
+        finally:
+            graph_code = stop_node(pose_graph)
+    codes = [run['exit_code'] for run in runs]
+    return {'loops': collector.loops, 'odometry': collector.odometry,
+            'diagnostics': runs[-1]['diagnostics'] if runs else {},
+            'exit_codes': {'detector': next((c for c in codes if c), 0),
+                           'pose_graph': graph_code},
+            'replay': runs[-1]['replay'] if runs else '', 'runs': runs}
 
 
-def _replay_into_nodes(bag, out, detector_params, rate, n_scans, drain_timeout_s, env,
-                       collector) -> dict:
-    pose_graph = start_node('overlapnet_ros.ros.pose_graph_node',
-                            {'trajectory_out': str(out / 'pose_graph'), 'path_period_s': 2.0},
-                            out / 'pose_graph.log', env)
-    detector = start_node('overlapnet_ros.ros.detector_node', detector_params,
-                          out / 'detector.log', env)
+def _replay_into_detector(bag, log, detector_params, rate, n_scans, drain_timeout_s, env,
+                          collector, pose_graph) -> dict:
+    detector = start_node('overlapnet_ros.ros.detector_node', detector_params, log, env)
+    replay = None
     try:
         wait_for_pose_graph(collector, {'pose_graph': pose_graph, 'detector': detector},
                             timeout_s=120.0)
@@ -167,7 +196,7 @@ def _replay_into_nodes(bag, out, detector_params, rate, n_scans, drain_timeout_s
             time.sleep(0.5)
         time.sleep(2.0)  # the last loop records and diagnostics
     finally:
-        codes = {'detector': stop_node(detector), 'pose_graph': stop_node(pose_graph)}
-    return {'loops': collector.loops, 'odometry': collector.odometry,
-            'diagnostics': collector.diagnostics, 'exit_codes': codes,
-            'replay': replay.stdout.strip().splitlines()[-1] if replay.stdout else ''}
+        code = stop_node(detector)
+    return {'diagnostics': dict(collector.diagnostics), 'exit_code': code,
+            'replay': replay.stdout.strip().splitlines()[-1] if replay and replay.stdout
+            else ''}

@@ -41,8 +41,8 @@ DESCRIPTIONS = {
                           'scans; 0: never by time',
     'selector.mode': "best_overlap | cov_nearest_of_top_k (the paper's CovNearestOfTop10)",
     'selector.top_k': 'predicted overlaps kept before the ranking',
-    'selector.max_candidates': 'at most this many gated candidates per query, nearest first; '
-                               '0: all',
+    'selector.max_candidates': 'at most this many gated candidates per query, nearest first '
+                               '(other sessions: the descriptor shortlist); 0: all',
     'odometry.internal.voxel_size_m': 'KISS-ICP map voxel; 0: max_range_m / 100',
     'cache.max_entries': 'bound on cached scans; 0: unbounded',
     'cache.max_bytes': 'bound on the bytes of the cached scans, embeddings and stored clouds '

@@ -50,7 +50,9 @@ class SelectorConfig(BaseModel):
         7.5, ge=0, description='place extent: the gate tests the distance to the nearest '
         'position within this radius of the candidate (scans metres apart still overlap)')
     max_candidates: Optional[int] = Field(
-        None, gt=0, description='keep at most this many gated candidates, nearest first')
+        None, gt=0, description='keep at most this many gated candidates, nearest first; '
+        'ungated ones (another session, no odometry) are left to the descriptor shortlist '
+        '(without a descriptor head: at most this many candidates in all)')
     descriptor_top_k: int = Field(
         25, ge=0, description='with a model that has a descriptor head: only the gated '
         'candidates with the most similar global descriptors (cosine) go to the heads; '
@@ -109,8 +111,10 @@ def gate_candidates(config: SelectorConfig, query_scan_index: int, scan_indices:
     # rows (NaN) after them, the newest first among those.
     order = np.lexsort((-scan_indices[rows], metres, np.nan_to_num(dist, nan=np.inf)))
     rows, dist = rows[order], dist[order]
-    if config.max_candidates is not None:
-        rows, dist = rows[:config.max_candidates], dist[:config.max_candidates]
+    if config.max_candidates is not None:  # of the gated; ungated ones: the shortlist's job
+        keep = ~np.isfinite(dist)
+        keep[:config.max_candidates] = True
+        rows, dist = rows[keep], dist[keep]
     return Gate(rows.astype(np.int64), dist)
 
 
@@ -182,8 +186,11 @@ class CandidateSelector:
         descriptor: the query's (D,) global descriptor, or None (no head: every position).
         The positions are in increasing order.
         """
-        k = self.config.descriptor_top_k
-        if not k or descriptor is None or not cache.descriptor_dim or len(rows) <= k:
+        k, most = self.config.descriptor_top_k, self.config.max_candidates
+        if not k or descriptor is None or not cache.descriptor_dim:
+            # No descriptor: the first max_candidates rows, the gated nearest first.
+            return np.arange(len(rows) if most is None else min(len(rows), most))
+        if len(rows) <= k:
             return np.arange(len(rows))
         similarity = cache.descriptors[rows].astype(np.float32) @ np.asarray(descriptor,
                                                                              np.float32)
