@@ -21,12 +21,12 @@ class _Recorded:
     A simulated sequence whose scans are kept in memory as first read (for ground truth).
 
     Their semantic ids are kept too (uint16: the simulator's instance bits are 0), so the bag
-    carries the label field an all-cues model needs.
+    carries the label field an all-cues model needs. t0: seconds added to every stamp.
     """
 
-    def __init__(self, sequence):
+    def __init__(self, sequence, t0: float = 0.0):
         self.sequence, self.scans, self.labels = sequence, {}, {}
-        self.poses, self.timestamps = sequence.poses, sequence.timestamps
+        self.poses, self.timestamps = sequence.poses, sequence.timestamps + t0
 
     def __len__(self):
         return len(self.sequence)
@@ -106,6 +106,9 @@ def run(args) -> int:
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
+    if args.sessions == 2:
+        from overlapnet_ros.cli.demo_sessions import run_sessions
+        return run_sessions(args, weights, out, start)
     overrides = {'seed': args.seed} | ({'n_scans': args.scans} if args.scans else {})
     simulated = SimulatedSequence(SimulatorConfig(**overrides))
     simulated.plot_map(out / 'map.png')
@@ -203,6 +206,10 @@ def register(subparsers):
     parser.add_argument('--exclude-recent', type=int, default=100)
     parser.add_argument('--max-candidates', type=int, default=10,
                         help='nearest gated candidates per query run through the heads')
+    parser.add_argument('--sessions', type=int, choices=(1, 2), default=1,
+                        help='2: drive the town again from another start, into a restarted '
+                             'detector (its cache restored) and the same pose graph, with no '
+                             'shared odometry; report the loops between the sessions')
     parser.add_argument('--radius', type=float, default=10.0,
                         help='ground truth: revisit candidates within this distance, metres')
     parser.set_defaults(run=run)

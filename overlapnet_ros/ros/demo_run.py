@@ -167,7 +167,8 @@ def run_nodes_on_bags(bags: list, out: Path, detector_params: dict, rate: float,
             'diagnostics': runs[-1]['diagnostics'] if runs else {},
             'exit_codes': {'detector': next((c for c in codes if c), 0),
                            'pose_graph': graph_code},
-            'replay': runs[-1]['replay'] if runs else '', 'runs': runs}
+            'replay': runs[-1]['replay'] if runs else '', 'runs': runs,
+            'graph_diagnostics': collector.graph_diagnostics}
 
 
 def _replay_into_detector(bag, log, detector_params, rate, n_scans, drain_timeout_s, env,

@@ -74,7 +74,8 @@ class DetectorNode(Node):
             log = self.get_logger()
             (log.info if self.detector.restored else log.warning)(
                 self.detector.persistence_message)
-        self.counts = dict.fromkeys(REFUSED + ('received', 'loops_published', 'markers'), 0)
+        self.counts = dict.fromkeys(REFUSED + ('received', 'loops_published', 'markers',
+                                                 'unpublished_at_shutdown'), 0)
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
                         ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify',
@@ -161,7 +162,9 @@ class DetectorNode(Node):
                                           f' s (#{n}): {tracked.rejected}')
             return
         estimate = tracked.odometry
-        if self.odom_pub is not None and estimate is not None:
+        if not self.context.ok():  # shutting down: tracked and cached, nowhere to publish
+            self.counts['unpublished_at_shutdown'] += 1
+        elif self.odom_pub is not None and estimate is not None:
             self.odom_pub.publish(odometry_message(
                 item.scan.stamp, self.frame_id, item.frame_id, estimate.pose,
                 estimate.pose_covariance_ros()))
@@ -251,6 +254,9 @@ class DetectorNode(Node):
                    f'searched, {discarded} waiting searches discarded at shutdown')
         if untracked:
             summary += f', {untracked} scans not tracked'
+        if self.counts['unpublished_at_shutdown']:  # the signal ended ROS before the drain
+            summary += (f" ({self.counts['unpublished_at_shutdown']} tracked after ROS shut "
+                        'down: cached, their odometry not published)')
         folder = self.detector.save()
         if folder is not None:
             config = self.detector.config.model_dump(mode='json')

@@ -1,0 +1,80 @@
+"""
+Nearest-neighbour index for the global descriptors beyond the exact product: faiss vs exact.
+
+The detector's shortlist is an exact float32 product over every cached descriptor (float16
+stored, as ``CandidateSelector.shortlist``). This measures it against faiss-cpu (PyPI wheel,
+abi3) at city scale: IndexFlatIP (exact, BLAS) and IndexHNSWFlat (graph, inner product) at
+25,000 to 200,000 entries of 256 values. Descriptors are drive-like, not uniform: a random
+walk on the sphere (consecutive scans alike) that jumps to a new street every 300 entries;
+queries are noisy copies of random entries (a revisit). Recall is that of the exact top 25.
+Run: ``pytest -m benchmark -s test/test_benchmark_ann.py`` (skipped without faiss-cpu).
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+DIM, K, QUERIES = 256, 25, 200
+
+
+def drive_descriptors(n: int, rng) -> np.ndarray:
+    """(n, DIM) unit float32 descriptors along streets of 300 scans each."""
+    steps = rng.normal(size=(n, DIM)).astype(np.float32) * 0.08
+    steps[::300] = rng.normal(size=(len(steps[::300]), DIM)) * 10.0  # a new street
+    walk = np.cumsum(steps, axis=0)
+    walk += rng.normal(size=(n, DIM)).astype(np.float32) * 0.3
+    return (walk / np.linalg.norm(walk, axis=1, keepdims=True)).astype(np.float32)
+
+
+def timed(search, queries) -> tuple:
+    """Per-query times (ms) and the (Q, K) results of ``search`` one query at a time."""
+    times, found = [], []
+    for q in queries:
+        tick = time.perf_counter()
+        found.append(search(q))
+        times.append(1e3 * (time.perf_counter() - tick))
+    return np.array(times), np.array(found)
+
+
+@pytest.mark.benchmark
+@pytest.mark.parametrize('n', [25_000, 100_000, 200_000])
+def test_benchmark_descriptor_index(n):
+    faiss = pytest.importorskip('faiss')
+    rng = np.random.default_rng(0)
+    base = drive_descriptors(n, rng)
+    stored = base.astype(np.float16)  # what the feature cache keeps
+    picks = rng.choice(n, QUERIES, replace=False)
+    queries = base[picks] + rng.normal(size=(QUERIES, DIM)).astype(np.float32) * 0.02
+    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+
+    def exact(q):
+        similarity = stored.astype(np.float32) @ q
+        return np.sort(np.argpartition(-similarity, K - 1)[:K])
+
+    t_exact, truth = timed(exact, queries)
+    rows = [('exact product (the detector)', 0.0, t_exact, 1.0)]
+    flat = faiss.IndexFlatIP(DIM)
+    flat.add(base)
+    t_flat, got = timed(lambda q: np.sort(flat.search(q[None], K)[1][0]), queries)
+    rows.append(('faiss IndexFlatIP', 0.0, t_flat, _recall(got, truth)))
+    tick = time.perf_counter()
+    hnsw = faiss.IndexHNSWFlat(DIM, 32, faiss.METRIC_INNER_PRODUCT)
+    hnsw.hnsw.efConstruction = 80
+    hnsw.add(base)
+    build = time.perf_counter() - tick
+    for ef in (64, 128):
+        hnsw.hnsw.efSearch = ef
+        t_hnsw, got = timed(lambda q: np.sort(hnsw.search(q[None], K)[1][0]), queries)
+        rows.append((f'faiss HNSW32 ef {ef}', build, t_hnsw, _recall(got, truth)))
+    print(f'\n{n} entries x {DIM}, top {K}, {QUERIES} queries, faiss threads '
+          f'{faiss.omp_get_max_threads()}')
+    print('index | build s | query p50 ms | p95 ms | recall of the exact top 25')
+    for name, seconds, times, recall in rows:
+        print(f'{name} | {seconds:.1f} | {np.median(times):.2f} | '
+              f'{np.percentile(times, 95):.2f} | {recall:.3f}')
+    assert rows[1][3] > 0.99  # faiss exact agrees with the product (float16 rounding aside)
+
+
+def _recall(got, truth) -> float:
+    return float(np.mean([len(set(a) & set(b)) / K for a, b in zip(got, truth)]))
