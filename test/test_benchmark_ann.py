@@ -6,7 +6,8 @@ stored, as ``CandidateSelector.shortlist``). This measures it against faiss-cpu 
 abi3) at city scale: IndexFlatIP (exact, BLAS) and IndexHNSWFlat (graph, inner product) at
 25,000 to 200,000 entries of 256 values. Descriptors are drive-like, not uniform: a random
 walk on the sphere (consecutive scans alike) that jumps to a new street every 300 entries;
-queries are noisy copies of random entries (a revisit). Recall is that of the exact top 25.
+queries are noisy copies of random entries (a revisit). Recall is that of the exact float32
+top 25 (a street's scans are near-ties, so float16 storage alone reorders some of them).
 Run: ``pytest -m benchmark -s test/test_benchmark_ann.py`` (skipped without faiss-cpu).
 """
 
@@ -52,8 +53,9 @@ def test_benchmark_descriptor_index(n):
         similarity = stored.astype(np.float32) @ q
         return np.sort(np.argpartition(-similarity, K - 1)[:K])
 
-    t_exact, truth = timed(exact, queries)
-    rows = [('exact product (the detector)', 0.0, t_exact, 1.0)]
+    truth = np.array([np.sort(np.argpartition(-(base @ q), K - 1)[:K]) for q in queries])
+    t_exact, got = timed(exact, queries)
+    rows = [('exact product of float16 (the detector)', 0.0, t_exact, _recall(got, truth))]
     flat = faiss.IndexFlatIP(DIM)
     flat.add(base)
     t_flat, got = timed(lambda q: np.sort(flat.search(q[None], K)[1][0]), queries)
@@ -73,7 +75,7 @@ def test_benchmark_descriptor_index(n):
     for name, seconds, times, recall in rows:
         print(f'{name} | {seconds:.1f} | {np.median(times):.2f} | '
               f'{np.percentile(times, 95):.2f} | {recall:.3f}')
-    assert rows[1][3] > 0.99  # faiss exact agrees with the product (float16 rounding aside)
+    assert rows[1][3] > 0.99  # faiss exact is exact
 
 
 def _recall(got, truth) -> float:
