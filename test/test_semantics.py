@@ -91,8 +91,8 @@ def test_labels_survive_kitti_folders_and_bags(sim, tmp_path):
 
 
 def test_the_demo_bag_carries_the_labels_an_all_cues_model_needs(sim, tmp_path):
-    from overlapnet_ros.cli.demo import _Recorded
-    recorded = _Recorded(sim)
+    from overlapnet_ros.cli.demo_truth import Recorded
+    recorded = Recorded(sim)
     write_sequence_bag(recorded, tmp_path / 'demo_bag', progress=False)
     bag = BagSequence(tmp_path / 'demo_bag')
     for i in range(len(sim)):

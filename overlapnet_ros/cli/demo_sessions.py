@@ -51,7 +51,7 @@ def _street(route, index: int) -> str:
 
 def run_sessions(args, weights: Path, out: Path, start: float) -> int:
     """Simulate both sessions, replay them one after the other, score, report."""
-    from overlapnet_ros.cli.demo import _Recorded, _score_loops, _true_loop_queries
+    from overlapnet_ros.cli.demo_truth import Recorded, score_loops, true_loop_queries
     from overlapnet_ros.core.network.checkpoint import read_checkpoint
     from overlapnet_ros.data.rosbag import write_sequence_bag
     from overlapnet_ros.data.route import RouteConfig
@@ -59,10 +59,10 @@ def run_sessions(args, weights: Path, out: Path, start: float) -> int:
     from overlapnet_ros.ros.demo_run import run_nodes_on_bags
 
     scans = {'n_scans': args.scans} if args.scans else {}
-    first = _Recorded(SimulatedSequence(SimulatorConfig(seed=args.seed, **scans)))
+    first = Recorded(SimulatedSequence(SimulatorConfig(seed=args.seed, **scans)))
     route = RouteConfig(waypoints=SESSION_2_WAYPOINTS, lanes=[0] * (len(SESSION_2_WAYPOINTS) - 1))
     simulated = SimulatedSequence(SimulatorConfig(seed=args.seed, route=route, **scans))
-    second = _Recorded(simulated, t0=float(first.timestamps[-1]) + GAP_S)
+    second = Recorded(simulated, t0=float(first.timestamps[-1]) + GAP_S)
     joint = _Joint(first, second)
     print(f'[1/5] synthetic town, seed {args.seed}: session 1 {len(first)} scans, session 2 '
           f'{len(second)} scans (another route, {GAP_S:g} s later); writing two rosbag2')
@@ -70,7 +70,7 @@ def run_sessions(args, weights: Path, out: Path, start: float) -> int:
     for i, sequence in enumerate((first, second), 1):
         write_sequence_bag(sequence, out / f'bag_{i}', storage='mcap', labels=semantic)
 
-    truth, pairs, overlap = _true_loop_queries(joint, args.exclude_recent, args.radius)
+    truth, pairs, overlap = true_loop_queries(joint, args.exclude_recent, args.radius)
     n1 = len(first)
     between_truth = pairs[(pairs[:, 0] >= n1) & (pairs[:, 1] < n1) & (overlap > 0.3)]
     revisits = set(between_truth[:, 0].tolist())
@@ -87,7 +87,7 @@ def run_sessions(args, weights: Path, out: Path, start: float) -> int:
     result = run_nodes_on_bags([(out / 'bag_1', len(first)), (out / 'bag_2', len(second))],
                                out, params, args.rate)
     stamp_index = {round(float(s), 6): i for i, s in enumerate(joint.timestamps)}
-    loops = _score_loops(result['loops'], joint, lambda t: stamp_index[round(float(t), 6)])
+    loops = score_loops(result['loops'], joint, lambda t: stamp_index[round(float(t), 6)])
     between = [row for row in loops if row['match'] < n1 <= row['query']]
     true_between = [row for row in between if row['true']]
     found = {_street(simulated.route, row['query'] - n1) for row in true_between}

@@ -75,7 +75,7 @@ class DetectorNode(Node):
             (log.info if self.detector.restored else log.warning)(
                 self.detector.persistence_message)
         self.counts = dict.fromkeys(REFUSED + ('received', 'loops_published', 'markers',
-                                                 'unpublished_at_shutdown'), 0)
+                                               'unpublished_at_shutdown'), 0)
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
                         ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify',
