@@ -128,7 +128,8 @@ def _joint_ate(result, joint, out: Path) -> dict:
     tum = out / 'pose_graph' / 'trajectory_tum.txt'
     if not tum.is_file():
         return {}
-    graph = dict(zip(np.round(read_tum(tum)[0], 6), read_tum(tum)[1]))
+    graph_stamps, graph_poses = read_tum(tum)
+    graph = dict(zip(np.round(graph_stamps, 6), graph_poses))
     stamps = np.round(joint.timestamps, 6)
     both = [i for i, s in enumerate(stamps) if s in graph and s in result['odometry']]
     if not both:

@@ -94,17 +94,17 @@ class PoseGraph(LoopUpkeep):
         if not np.isfinite(stamp) or (k and stamp <= self._nodes.stamps[k - 1]):
             raise ValueError(f'odometry stamp {stamp} does not increase')
         body_cov = ros_to_tangent_covariance(cov, pose)
-        step_cov, drift, delta, why = None, False, None, 'the first pose' if k == 0 else None
+        step_cov, drift, delta, why = None, False, None, None
         if k:
             delta = lie.inverse(self._nodes.odometry(k - 1)) @ pose
             why = session_break(stamp, pose, frame, self._nodes.stamps[k - 1],
                                 self._nodes.odometry(k - 1), self.sessions.frame, self.config)
-        if why and k:  # no odometry between the sessions: a weak link, until loops place it
-            step_cov = ros_to_tangent_covariance(
-                np.diag(np.square(self.config.session_link_sigmas)), delta)
-        elif k:
-            step_cov, drift = self._noise.step(delta, cov, body_cov,
-                                               self._nodes.body_covariance(k - 1))
+            if why:  # no odometry between the sessions: a weak link, until loops place it
+                step_cov = ros_to_tangent_covariance(
+                    np.diag(np.square(self.config.session_link_sigmas)), delta)
+            else:
+                step_cov, drift = self._noise.step(delta, cov, body_cov,
+                                                   self._nodes.body_covariance(k - 1))
         for first in (True, False):
             try:
                 self._add_to_isam(k, pose, delta, step_cov)
@@ -118,12 +118,12 @@ class PoseGraph(LoopUpkeep):
                 step_cov, drift = drift_covariance(delta, self.config), True
         self._nodes.add(stamp, pose, body_cov, step_cov)
         self.sessions.frame = frame or self.sessions.frame
-        if why:
+        if k == 0 or why:
             self.sessions.starts.append(k)
             self.stats.sessions = len(self.sessions)
-            if k:
-                self.notices.append(f'session {self.stats.sessions} starts at {stamp:.3f} s: '
-                                    f'{why}; it is placed by the loops to earlier sessions')
+        if why:
+            self.notices.append(f'session {self.stats.sessions} starts at {stamp:.3f} s: '
+                                f'{why}; it is placed by the loops to earlier sessions')
         self.stats.odometry_nodes = len(self._nodes)
         self.stats.odometry_drift_steps += drift
         self._refresh()

@@ -69,8 +69,10 @@ class Sessions:
 
         new join: a pair of sessions is joined that was not before (it is to be settled).
         """
-        pairs = [self.pair(f.match, f.query) for f in loops]
-        joined = {p for p in pairs if p[0] != p[1]}
+        ends = np.array([(f.match, f.query) for f in loops], dtype=np.int64).reshape(-1, 2)
+        sessions = np.sort(np.searchsorted(self.starts, ends, side='right') - 1, axis=1)
+        between = sessions[sessions[:, 0] != sessions[:, 1]]
+        joined = set(map(tuple, between.tolist()))
         new = bool(joined - self.joined)
         self.joined = joined
-        return sum(p[0] != p[1] for p in pairs), new
+        return len(between), new
