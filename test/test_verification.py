@@ -193,3 +193,28 @@ def test_verification_in_a_worker_process_gives_the_same_result(kitti_dir):
             child.verify(np.zeros((0, 2)), stored)
     finally:
         child.close()
+
+
+@pytest.mark.parametrize('worker_process', [False, True])
+def test_a_query_key_shares_the_query_map_across_candidates(kitti, worker_process):
+    """Scan 9 against 0, 2 and 5 under one key: each result that of a fresh verification."""
+    from overlapnet_ros.core.detection.verification import make_verifier
+    fresh = Verifier(VerificationConfig())
+    keyed = make_verifier(VerificationConfig(worker_process=worker_process))
+    try:
+        for match in (0, 2, 5):
+            stored = fresh.prepare_scan(kitti[match])
+            a = fresh.verify(kitti[9], stored, 0.0)
+            b = keyed.verify(kitti[9] if match == 0 else None, stored, 0.0, query_key=9)
+            assert (a.accepted, a.reason) == (b.accepted, b.reason) == (True, 'accepted')
+            np.testing.assert_allclose(b.pose, a.pose, atol=1e-9)
+            assert b.fitness == pytest.approx(a.fitness, abs=1e-9)
+            assert b.rmse == pytest.approx(a.rmse, abs=1e-9)
+        # A new key is a new query: it needs its points, and says so without them.
+        with pytest.raises((ValueError, RuntimeError), match='no query points.*key 3'):
+            keyed.verify(None, stored, 0.0, query_key=3)
+        near = keyed.verify(kitti[3], fresh.prepare_scan(kitti[0]), 0.0, query_key=3)
+        t_err, _ = _errors(relative_pose(kitti.poses[0], kitti.poses[3]), near.pose)
+        assert near.accepted and t_err < 0.1
+    finally:
+        getattr(keyed, 'close', lambda: None)()

@@ -31,7 +31,8 @@ class Verifications:
             if reference is None:
                 reference = self.sequence[int(candidate)]
             result = self.detector.verifier.verify(self.sequence[int(query)], reference,
-                                                   yaw_deg=float(yaw_deg))
+                                                   yaw_deg=float(yaw_deg),
+                                                   query_key=int(query))
             self.times_ms.append(1e3 * result.time_s)
             self.done[key] = result
         return self.done[key]

@@ -209,7 +209,8 @@ class LoopDetector:
         found = verify_ranked(
             self.selector.rank(overlaps, distances), indices, stamps, overlaps, yaws,
             scan.stamp,
-            lambda match, yaw: self.verifier.verify(scan.points, self._cloud(match), yaw),
+            lambda match, yaw: self.verifier.verify(scan.points, self._cloud(match), yaw,
+                                                    query_key=(scan.index, scan.stamp)),
             c.verify_top)
         result.loop, result.match_index = found.loop, found.match_index
         result.verifications = found.verifications

@@ -1,11 +1,14 @@
 """
 The registration stages of a loop verification (verification.py), coarse to fine.
 
-First an x-y translation search at the seeded yaw (voxel-occupancy agreement on a grid),
-because loop pairs can be metres apart along a road, where ICP from a zero translation
-slides too slowly; then per stage either kiss-icp (point-to-point, Geman-McClure kernel,
-voxel-hash map) or small_gicp (VGICP over Gaussian voxels). Each returns the (4, 4) pose
-of the source (the stored candidate) in the target's (the live query's) frame.
+The live query's side (``QueryMap``: its cropped, voxelised points, their k-d tree, the
+occupancy grid and each stage's map) is built once per query scan and shared by the
+verification of each of its candidates. First an x-y translation search at the seeded yaw
+(voxel-occupancy agreement on a grid), because loop pairs can be metres apart along a road,
+where ICP from a zero translation slides too slowly; then per stage either kiss-icp
+(point-to-point, Geman-McClure kernel, voxel-hash map) or small_gicp (VGICP over Gaussian
+voxels). Each returns the (4, 4) pose of the source (the stored candidate) in the target's
+(the live query's) frame.
 """
 
 import os
@@ -13,53 +16,136 @@ import os
 import numpy as np
 
 
-def translation_search(source, target, guess, config):
+class QueryMap:
+    """
+    The target of every verification of one query scan, each part built on first use.
+
+    points: (N, 3) float64, the scan within ``max_range_m``, one point per
+    ``query_voxel_m`` voxel (the map ICP aligns to and the reference of the fitness).
+    """
+
+    def __init__(self, query_points, config):
+        c = self.config = config
+        self.threads = c.max_threads or cores()
+        xyz = np.asarray(query_points)[:, :3].astype(np.float64)
+        xyz = xyz[np.einsum('ij,ij->i', xyz, xyz) <= c.max_range_m ** 2]
+        # One library per backend: libgomp's idle threads (small_gicp) spinning beside
+        # kiss-icp's TBB ones cost the kiss_icp backend a third of its time.
+        self.gicp = c.backend == 'small_gicp'
+        if self.gicp:
+            import small_gicp
+            self.cloud = small_gicp.voxelgrid_sampling(xyz, c.query_voxel_m,
+                                                       num_threads=self.threads)
+            self.points = np.ascontiguousarray(self.cloud.points()[:, :3])
+        else:
+            from kiss_icp.voxelization import voxel_down_sample
+            self.points = voxel_down_sample(xyz, c.query_voxel_m)
+        self._tree = self._grid = None
+        self._maps = {}
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def nearest(self, points: np.ndarray):
+        """(distance, index) of the nearest of ``points`` to each of the (M, 3) points."""
+        if self.gicp:
+            index, sq = self.tree.batch_nearest_neighbor_search(points,
+                                                                num_threads=self.threads)
+            return np.sqrt(np.asarray(sq)), np.asarray(index, dtype=np.int64)
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+            self._tree = cKDTree(self.points, leafsize=32, balanced_tree=False,
+                                 compact_nodes=False)
+        return self._tree.query(points, workers=self.threads)
+
+    @property
+    def tree(self):
+        """small_gicp's k-d tree of ``points`` (backend small_gicp)."""
+        if self._tree is None:
+            import small_gicp
+            self._tree = small_gicp.KdTree(self.cloud, num_threads=self.threads)
+        return self._tree
+
+    def gaussian_map(self, voxel: float):
+        """small_gicp's Gaussian voxel map of the points (10-neighbour covariances)."""
+        if ('gicp', voxel) not in self._maps:
+            import small_gicp
+            if not self._maps.get('covariances'):
+                small_gicp.estimate_covariances(self.cloud, self.tree, num_neighbors=10,
+                                                num_threads=self.threads)
+                self._maps['covariances'] = True
+            voxel_map = small_gicp.GaussianVoxelMap(voxel)
+            voxel_map.insert(self.cloud)
+            self._maps['gicp', voxel] = voxel_map
+        return self._maps['gicp', voxel]
+
+    def hash_map(self, voxel: float):
+        """kiss-icp's voxel-hash map of the points, at half ``voxel``."""
+        if ('kiss', voxel) not in self._maps:
+            from kiss_icp.mapping import VoxelHashMap
+            from kiss_icp.voxelization import voxel_down_sample
+            voxel_map = VoxelHashMap(voxel, self.config.max_range_m * 2.0, 20)
+            voxel_map.add_points(voxel_down_sample(self.points, 0.5 * voxel))
+            self._maps['kiss', voxel] = voxel_map
+        return self._maps['kiss', voxel]
+
+    def occupancy(self):
+        """
+        (occupied, origin, pad): a boolean grid of ``translation_step_m`` cells.
+
+        The grid spans the points plus ``pad`` = 2 x the search's steps on each side in x
+        and y, so every shift of the search indexes inside it.
+        """
+        if self._grid is None:
+            c = self.config
+            pad = 2 * int(np.floor(c.translation_search_m / c.translation_step_m))
+            origin = np.floor(self.points.min(0) / c.translation_step_m).astype(np.int64)
+            origin[:2] -= pad
+            index = np.floor(self.points / c.translation_step_m).astype(np.int64) - origin
+            occupied = np.zeros(index.max(0) + 1 + [pad, pad, 0], dtype=bool)
+            occupied[tuple(index.T)] = True
+            self._grid = occupied, origin, pad
+        return self._grid
+
+
+def translation_search(source, target: QueryMap, guess, config):
     """Shift ``guess`` by the x-y grid step whose source cells best agree with the target's."""
     from kiss_icp.voxelization import voxel_down_sample
-    c = config
-    cell = c.translation_step_m
-    # A dense boolean occupancy grid of the target: look-ups are plain indexing.
-    lo = np.floor(target.min(0) / cell).astype(np.int64)
-    target_idx = np.floor(target / cell).astype(np.int64) - lo
-    dims = target_idx.max(0) + 1
-    occupied = np.zeros(dims, dtype=bool)
-    occupied[tuple(target_idx.T)] = True
+    cell = config.translation_step_m
+    occupied, origin, pad = target.occupancy()
+    steps, dims = pad // 2, np.array(occupied.shape)
     # Coarse source points, about one per two cells, keep the look-ups at ~1e5.
     source = voxel_down_sample(source, 2.0 * cell) @ guess[:3, :3].T + guess[:3, 3]
-    steps = int(np.floor(c.translation_search_m / cell))
+    index = np.floor(source / cell).astype(np.int64) - origin
+    # Only points some shift brings onto the target's cells (the grid less its pad) count;
+    # every shift of those stays inside the grid.
+    useful = np.all((index >= [steps, steps, 0]) & (index < dims - [steps, steps, 0]), axis=1)
+    flat = np.ravel_multi_index(tuple(index[useful].T), dims)
     offsets = np.arange(-steps, steps + 1)
-    src_idx = np.floor(source / cell).astype(np.int64) - lo  # (n, 3)
-    # Shifting by whole cells shifts the indices: (S, S, n) x and y indices.
-    ix, iy, iz = np.broadcast_arrays(src_idx[None, None, :, 0] + offsets[:, None, None],
-                                     src_idx[None, None, :, 1] + offsets[None, :, None],
-                                     src_idx[None, None, :, 2])
-    inside = ((ix >= 0) & (ix < dims[0]) & (iy >= 0) & (iy < dims[1])
-              & (iz >= 0) & (iz < dims[2]))
-    flat = np.ravel_multi_index((ix, iy, iz), dims, mode='clip')
-    hits = occupied.ravel()[flat] & inside
-    score = hits.sum(-1)
+    stride_x, stride_y = dims[1] * dims[2], dims[2]
+    shifted = (flat[None, None, :] + (stride_x * offsets)[:, None, None]
+               + (stride_y * offsets)[None, :, None])
+    score = occupied.ravel()[shifted].sum(-1)
     bx, by = np.unravel_index(int(score.argmax()), score.shape)
     best = guess.copy()
     best[:2, 3] += cell * np.array([offsets[bx], offsets[by]], dtype=np.float64)
     return best
 
 
-def kiss_icp_stages(registration, source, target, guess, config):
+def kiss_icp_stages(registration, source, target: QueryMap, guess, config):
     """Run kiss-icp's point-to-point ICP per stage, coarse to fine."""
-    from kiss_icp.mapping import VoxelHashMap
     from kiss_icp.voxelization import voxel_down_sample
-    c = config
     pose = guess
-    for voxel, max_corr, kernel in zip(c.stage_voxels_m, c.stage_max_correspondence_m,
-                                       c.stage_kernels):
-        voxel_map = VoxelHashMap(voxel, c.max_range_m * 2.0, 20)
-        voxel_map.add_points(voxel_down_sample(target, 0.5 * voxel))
+    for voxel, max_corr, kernel in zip(config.stage_voxels_m,
+                                       config.stage_max_correspondence_m,
+                                       config.stage_kernels):
         moving = voxel_down_sample(source, 1.5 * voxel)
-        pose = registration.align_points_to_map(moving, voxel_map, pose, max_corr, kernel)
+        pose = registration.align_points_to_map(moving, target.hash_map(voxel), pose,
+                                                max_corr, kernel)
     return pose
 
 
-def small_gicp_stages(source, target, guess, config):
+def small_gicp_stages(source, target: QueryMap, guess, config):
     """
     Run the stages with small_gicp's VGICP.
 
@@ -67,19 +153,14 @@ def small_gicp_stages(source, target, guess, config):
     stage's size; the source's points are taken at 1.5 x the finest stage voxel.
     """
     import small_gicp
-    c = config
-    threads = c.max_threads or cores()
-    target_cloud, _ = small_gicp.preprocess_points(
-        target, downsampling_resolution=c.query_voxel_m, num_threads=threads)
     source_cloud, _ = small_gicp.preprocess_points(
-        source, downsampling_resolution=1.5 * c.stage_voxels_m[-1], num_threads=threads)
+        source, downsampling_resolution=1.5 * config.stage_voxels_m[-1],
+        num_threads=target.threads)
     pose = guess
-    for voxel in c.stage_voxels_m:
-        voxel_map = small_gicp.GaussianVoxelMap(voxel)
-        voxel_map.insert(target_cloud)
-        pose = small_gicp.align(voxel_map, source_cloud, init_T_target_source=pose,
-                                num_threads=threads,
-                                max_iterations=c.gicp_max_iterations).T_target_source
+    for voxel in config.stage_voxels_m:
+        pose = small_gicp.align(target.gaussian_map(voxel), source_cloud,
+                                init_T_target_source=pose, num_threads=target.threads,
+                                max_iterations=config.gicp_max_iterations).T_target_source
     return pose
 
 

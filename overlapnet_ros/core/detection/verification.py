@@ -17,8 +17,8 @@ import time
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.detection.registration import (kiss_icp_stages, small_gicp_stages,
-                                                        translation_search)
+from overlapnet_ros.core.detection.registration import (kiss_icp_stages, QueryMap,
+                                                        small_gicp_stages, translation_search)
 from overlapnet_ros.core.detection.remote import Remote
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
@@ -136,6 +136,7 @@ class Verifier:
         self._registration = (Registration(c.max_iterations, c.convergence_criterion,
                                            c.max_threads) if c.backend == 'kiss_icp' else None)
         self.stats = VerificationStats()
+        self._query = None  # (key, QueryMap) of the last keyed query
 
     def prepare_scan(self, points: np.ndarray) -> np.ndarray:
         """
@@ -156,8 +157,9 @@ class Verifier:
         xyz = xyz[np.einsum('ij,ij->i', xyz, xyz) <= self.config.max_range_m ** 2]
         return voxel_down_sample(xyz, voxel)
 
-    def verify(self, query_points: np.ndarray, candidate_points: np.ndarray,
-               yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None) -> Verification:
+    def verify(self, query_points: np.ndarray | None, candidate_points: np.ndarray,
+               yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None,
+               query_key=None) -> Verification:
         """
         Register the query scan to the candidate scan and test the result.
 
@@ -166,10 +168,13 @@ class Verifier:
         the candidate's yaw seen from the query (``geometry.relative_yaw_deg(T_query,
         T_candidate)``), so ICP starts from a rotation of -yaw_deg. initial_guess: (4, 4)
         query-in-candidate guess replacing it (the translation search is centred on it).
+        query_key: any hashable naming the query scan (e.g. its stamp): the query's map is
+        then built once and reused while the key stays the same (query_points may then be
+        None after the first call).
         """
         start = time.perf_counter()
         c = self.config
-        query = self._crop_voxelise(np.asarray(query_points)[:, :3], c.query_voxel_m)
+        query = self._query_map(query_points, query_key)
         candidate = self.prepare_scan(candidate_points).astype(np.float64)
         guess = yaw_pose(-yaw_deg) if initial_guess is None else np.array(initial_guess, float)
         if min(len(query), len(candidate)) < 10:
@@ -182,6 +187,14 @@ class Verifier:
         moving = self._icp(candidate, query, moving)
         return self._score(candidate, query, moving, start)
 
+    def _query_map(self, query_points, query_key) -> QueryMap:
+        """Return the query's map: the kept one while ``query_key`` repeats, else a new one."""
+        if query_key is None or self._query is None or self._query[0] != query_key:
+            if query_points is None:
+                raise ValueError(f'no query points for a new query (key {query_key!r})')
+            self._query = (query_key, QueryMap(query_points, self.config))
+        return self._query[1]
+
     def _icp(self, source, target, guess):
         """Register ``source`` points to ``target``, coarse to fine: (4, 4)."""
         if self.config.backend == 'small_gicp':
@@ -190,22 +203,20 @@ class Verifier:
 
     def _score(self, source, target, moving, start):
         """Fitness, RMSE and covariance of ``moving`` (source in the target's frame)."""
-        from scipy.spatial import cKDTree
         from kiss_icp.voxelization import voxel_down_sample
         c = self.config
         pose = lie.inverse(moving)  # what a loop reports: the query in the candidate's frame
         source = voxel_down_sample(source, 1.5 * c.stage_voxels_m[-1])
         moved = source @ moving[:3, :3].T + moving[:3, 3]
-        tree = cKDTree(target, leafsize=32, balanced_tree=False, compact_nodes=False)
-        dist, index = tree.query(moved, distance_upper_bound=c.inlier_distance_m)
-        inlier = np.isfinite(dist)
+        dist, index = target.nearest(moved)
+        inlier = dist <= c.inlier_distance_m
         n_in = int(inlier.sum())
         fitness = n_in / len(source)
         if n_in < 10:
             return self._finish(False, pose, fitness, np.inf, np.full((6, 6), np.nan),
                                 'too_few_points', start)
         rmse = float(np.sqrt((dist[inlier] ** 2).mean()))
-        cov_moving = covariance_ros(moved[inlier], target[index[inlier]], moving,
+        cov_moving = covariance_ros(moved[inlier], target.points[index[inlier]], moving,
                                     kernel=c.stage_kernels[-1])
         # moving' = moving exp(xi) (body) is pose' = exp(-xi) pose (world): same covariance.
         cov = lie.world_to_ros(lie.ros_to_body(cov_moving, moving), pose)
@@ -238,13 +249,20 @@ class ProcessVerifier(Verifier):
         self._remote = Remote('overlapnet_ros.core.detection.verification:Verifier',
                               (self.config,), name='verification process',
                               niceness=self.config.process_niceness)
+        self._sent_key = None  # the query key the child holds the map of
 
-    def verify(self, query_points: np.ndarray, candidate_points: np.ndarray,
-               yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None) -> Verification:
-        """``Verifier.verify`` in the child; the stats are kept here."""
-        query = np.ascontiguousarray(np.asarray(query_points)[:, :3], dtype=np.float32)
-        return self._record(self._remote.call('verify', query, np.asarray(candidate_points),
-                                              float(yaw_deg), initial_guess))
+    def verify(self, query_points: np.ndarray | None, candidate_points: np.ndarray,
+               yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None,
+               query_key=None) -> Verification:
+        """``Verifier.verify`` in the child; a repeated query key sends no points again."""
+        query = None
+        if query_points is not None and (query_key is None or query_key != self._sent_key):
+            query = np.ascontiguousarray(np.asarray(query_points)[:, :3], dtype=np.float32)
+        self._sent_key = None  # unknown until the child has answered
+        result = self._remote.call('verify', query, np.asarray(candidate_points),
+                                   float(yaw_deg), initial_guess, query_key)
+        self._sent_key = query_key
+        return self._record(result)
 
     def close(self):
         """Stop the child (idempotent)."""
