@@ -1,13 +1,14 @@
 """
 Nearest-neighbour index for the global descriptors beyond the exact product: faiss vs exact.
 
-The detector's shortlist is an exact float32 product over every cached descriptor (float16
-stored, as ``CandidateSelector.shortlist``). This measures it against faiss-cpu (PyPI wheel,
+The detector's shortlist is an exact float32 product over every cached descriptor (as
+``CandidateSelector.shortlist``). This measures it against faiss-cpu (PyPI wheel,
 abi3) at city scale: IndexFlatIP (exact, BLAS) and IndexHNSWFlat (graph, inner product) at
 25,000 to 200,000 entries of 256 values. Descriptors are drive-like, not uniform: a random
 walk on the sphere (consecutive scans alike) that jumps to a new street every 300 entries;
 queries are noisy copies of random entries (a revisit). Recall is that of the exact float32
-top 25 (a street's scans are near-ties, so float16 storage alone reorders some of them).
+top 25, so the detector's own is 1 by definition; the float16 row shows what halving the
+storage would cost (a street's scans are near-ties, which float16 reorders).
 Run: ``pytest -m benchmark -s test/test_benchmark_ann.py`` (skipped without faiss-cpu).
 """
 
@@ -44,18 +45,21 @@ def test_benchmark_descriptor_index(n):
     faiss = pytest.importorskip('faiss')
     rng = np.random.default_rng(0)
     base = drive_descriptors(n, rng)
-    stored = base.astype(np.float16)  # what the feature cache keeps
+    half = base.astype(np.float16)
     picks = rng.choice(n, QUERIES, replace=False)
     queries = base[picks] + rng.normal(size=(QUERIES, DIM)).astype(np.float32) * 0.02
     queries /= np.linalg.norm(queries, axis=1, keepdims=True)
 
-    def exact(q):
-        similarity = stored.astype(np.float32) @ q
-        return np.sort(np.argpartition(-similarity, K - 1)[:K])
+    def exact(rows):
+        return lambda q: np.sort(np.argpartition(-(rows @ q), K - 1)[:K])
 
     truth = np.array([np.sort(np.argpartition(-(base @ q), K - 1)[:K]) for q in queries])
-    t_exact, got = timed(exact, queries)
-    rows = [('exact product of float16 (the detector)', 0.0, t_exact, _recall(got, truth))]
+    rows = []
+    for name, stored in (('exact float32 product (the detector)', base),
+                         ('exact product of float16 rows', half)):
+        t_exact, got = timed(exact(stored.astype(np.float32) if stored is half else stored),
+                             queries)
+        rows.append((name, 0.0, t_exact, _recall(got, truth)))
     flat = faiss.IndexFlatIP(DIM)
     flat.add(base)
     t_flat, got = timed(lambda q: np.sort(flat.search(q[None], K)[1][0]), queries)
@@ -75,7 +79,7 @@ def test_benchmark_descriptor_index(n):
     for name, seconds, times, recall in rows:
         print(f'{name} | {seconds:.1f} | {np.median(times):.2f} | '
               f'{np.percentile(times, 95):.2f} | {recall:.3f}')
-    assert rows[1][3] > 0.99  # faiss exact is exact
+    assert rows[0][3] == 1.0 and rows[2][3] > 0.99  # both exact indexes are exact
 
 
 def _recall(got, truth) -> float:

@@ -3,7 +3,7 @@ The two-stage search on a 5,000-entry feature cache: descriptor stage, heads, on
 
 A synthetic cache of 5,000 entries (random uint8-coded embeddings, random unit descriptors,
 no prior: gate none) and the shipped model. Per query, timed apart: the descriptor stage
-(the selector's shortlist: one float16 -> float32 matrix product over all rows and a top k),
+(the selector's shortlist: one float32 matrix product over all rows and a top k),
 the heads on the k = 10 shortlisted candidates (decode + delta and correlation heads) and one
 yaw-seeded ICP verification of a real KITTI 00 pair (scans 0 and 3). Targets (issue 12):
 descriptor stage <= 20 ms, end to end <= 150 ms on 2 cores.
@@ -71,13 +71,13 @@ def test_benchmark_two_stage_search_on_5000_entries(kitti_dir):
 @pytest.mark.benchmark
 @pytest.mark.parametrize('n', [5_000, 50_000, 200_000])
 def test_benchmark_exact_descriptor_index_by_size(n):
-    """The shortlist's exact search alone (float16 rows, float32 product, top 25) by size."""
+    """The shortlist's exact search alone (float32 rows and product, top 25) by size."""
     from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
     rng = np.random.default_rng(0)
 
     class Rows:  # what shortlist reads of a FeatureCache
         descriptor_dim = 256
-        descriptors = rng.normal(size=(n, 256)).astype(np.float16)
+        descriptors = rng.normal(size=(n, 256)).astype(np.float32)
     selector = CandidateSelector(SelectorConfig(descriptor_top_k=25))
     query, rows = rng.normal(size=256).astype(np.float32), np.arange(n)
     times = []

@@ -87,7 +87,7 @@ class FeatureCache:
                 '_scan_indices': np.zeros(capacity, np.int64),
                 '_sessions': np.zeros(capacity, np.int64),
                 '_extra_bytes': np.zeros(capacity, np.int64),
-                '_descriptors': np.zeros((capacity, self.descriptor_dim), np.float16)}
+                '_descriptors': np.zeros((capacity, self.descriptor_dim), np.float32)}
         if old is not None:
             for name, tensor in rows.items():
                 tensor[:n].copy_(old[name][self._start:self._end])
@@ -152,7 +152,7 @@ class FeatureCache:
 
     @property
     def descriptors(self) -> np.ndarray:
-        """Global descriptors, (N, D) float16 of unit length; D = 0 without a descriptor head."""
+        """Global descriptors, (N, D) float32 of unit length; D = 0 without a descriptor head."""
         return self._descriptors[self._start:self._end]
 
     @property
@@ -211,7 +211,7 @@ class FeatureCache:
         self._covs[row] = np.nan if cumulative_cov is None else cumulative_cov
         self._extra_bytes[row] = extra_bytes
         if self.descriptor_dim:
-            self._descriptors[row] = np.asarray(descriptor, np.float16).reshape(-1)
+            self._descriptors[row] = np.asarray(descriptor, np.float32).reshape(-1)
         self._extra_total += int(extra_bytes)
         self._end += 1
         self.stats.appended += 1

@@ -192,8 +192,10 @@ class CandidateSelector:
             return np.arange(len(rows) if most is None else min(len(rows), most))
         if len(rows) <= k:
             return np.arange(len(rows))
-        similarity = cache.descriptors[rows].astype(np.float32) @ np.asarray(descriptor,
-                                                                             np.float32)
+        descriptors, query = cache.descriptors, np.asarray(descriptor, np.float32)
+        # All rows at once when most are candidates (no prior): no gathered copy.
+        similarity = ((descriptors @ query)[rows] if 4 * len(rows) > len(descriptors)
+                      else descriptors[rows] @ query)
         return np.sort(np.argpartition(-similarity, k - 1)[:k])
 
     def rank(self, overlaps, mahalanobis_distances=None) -> np.ndarray:
