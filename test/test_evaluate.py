@@ -599,8 +599,10 @@ def test_compared_models_are_scored_on_the_same_queries_and_truth(loop_kitti, tm
         'pairs'] > 0
     assert models['wide']['overlap_error']['mae'] == pytest.approx(
         models['main']['overlap_error']['mae'], abs=1e-5)
+    # The yaw is an argmax over 1-degree bins: the zero-weight channels change the order of
+    # the float sums, which flips a near-tie bin on one of ~300 pairs on some CPUs (AVX2).
     assert models['wide']['yaw_error_deg']['mean'] == pytest.approx(
-        models['main']['yaw_error_deg']['mean'], abs=1e-3)
+        models['main']['yaw_error_deg']['mean'], abs=0.02)
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary['models']) == {'main', 'wide'}
     assert evaluate([folder, '--out', out, '--compare', 'broken']) == 2
