@@ -80,7 +80,8 @@ class KissOdometry:
         points = np.ascontiguousarray(np.asarray(points_xyz)[:, :3], dtype=np.float64)
         times = np.zeros(len(points)) if point_times is None else np.asarray(point_times, float)
         motion = self._predicted_motion(float(stamp))
-        frame = self._preprocessor.preprocess(points, times, motion)
+        frame = (self._preprocessor.preprocess(points, times, motion)
+                 if self.kiss_config.data.deskew else self._crop(points))
         voxel = self.kiss_config.mapping.voxel_size
         frame_down = voxel_down_sample(frame, voxel * 0.5)
         source = voxel_down_sample(frame_down, voxel * 1.5)
@@ -116,6 +117,12 @@ class KissOdometry:
         self._cumulative = chain_increment(self._cumulative, pose, increment_cov)
         return OdometryEstimate(float(stamp), pose, increment, increment_cov,
                                 self._cumulative.copy())
+
+    def _crop(self, points: np.ndarray) -> np.ndarray:
+        """KISS-ICP's range crop without deskew, in numpy (its copy in and out is 10 ms)."""
+        data = self.kiss_config.data
+        distance = np.sqrt(np.einsum('ij,ij->i', points, points))
+        return points[(distance < data.max_range) & (distance > data.min_range)]
 
     def _map_tree(self):
         """
