@@ -258,3 +258,18 @@ def test_shipped_model_on_the_90_pairs_of_the_real_kitti_sample(kitti_dir, name)
     max_mae, min_correlation, max_mean, max_max = SAMPLE_BOUNDS[name]
     assert mae <= max_mae and correlation >= min_correlation
     assert yaw_error.mean() <= max_mean and yaw_error.max() <= max_max
+
+
+def test_bfloat16_only_where_the_cpu_has_it(images):
+    """By default bfloat16 only with native support (emulated it was ~6x slower); both agree."""
+    from overlapnet_ros.core.network.inference import native_bf16
+    model = OverlapNet()
+    auto = FastOverlapNet(model)
+    assert auto.dtype == (torch.bfloat16 if native_bf16() else torch.float32)
+    assert FastOverlapNet(model, bf16=True).dtype == torch.bfloat16  # asked for: honoured
+    with torch.no_grad():
+        reference = model.leg(torch.as_tensor(images[:1]))
+    for bf16 in (False, True):
+        got = FastOverlapNet(model, bf16=bf16).embed(images[:1])
+        scale = reference.abs().max()
+        assert (got - reference).abs().max() <= (0.05 if bf16 else 1e-4) * scale

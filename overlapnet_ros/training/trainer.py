@@ -17,6 +17,7 @@ import time
 import numpy as np
 from overlapnet_ros.core.images.projection import ProjectionConfig
 from overlapnet_ros.core.network.checkpoint import read_checkpoint, save_checkpoint
+from overlapnet_ros.core.network.inference import native_bf16
 from overlapnet_ros.core.network.model import ModelConfig, OverlapNet
 from overlapnet_ros.data.simulator import parse_simulator_spec as simulator_spec, SIM_PREFIX
 from overlapnet_ros.training import distributed
@@ -94,7 +95,8 @@ class Trainer:
             threads = max(1, torch.get_num_threads() // self.ctx.world_size)
         if threads is not None:
             torch.set_num_threads(threads)
-        self.bf16 = runtime.bf16
+        # bfloat16 on a CPU without it natively is emulated, several times slower.
+        self.bf16 = runtime.bf16 and (self.ctx.device.type != 'cpu' or native_bf16())
         self.started = time.monotonic()
 
     def _data(self):

@@ -1,8 +1,9 @@
 """
 Fast inference with a trained OverlapNet: the same function as the reference model, faster.
 
-The leg runs under bfloat16 autocast with channels-last memory. The circular network's heads
-are cheap (FFT correlation and a small per-column network) and run as they are, in float32.
+The leg runs under bfloat16 autocast (where the CPU has it natively) with channels-last
+memory. The circular network's heads are cheap (FFT correlation and a small per-column
+network) and run as they are, in float32.
 The paper's delta head dominates its cost (the literal delta tensor of one pair is 360 x 360
 x 128): here its first convolution, linear with a 1x15 stride-15 kernel, is a matmul of row
 blocks of |left_i - right_j| (built in a reused bfloat16 buffer that stays in cache) with the
@@ -19,18 +20,33 @@ import torch
 from torch.nn import functional as F
 
 
+def native_bf16() -> bool:
+    """
+    Whether this CPU computes bfloat16 natively (oneDNN: AVX-512 or newer).
+
+    Without it (AVX2 only: many laptops, AMD Zen 2/3) oneDNN emulates bfloat16 and the leg
+    runs ~6x slower than in float32 (measured: 450-690 vs 77-105 ms on an AVX2 EPYC).
+    """
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch without the probe: AVX-512 at least
+        return bool(getattr(torch.cpu, '_is_avx512_supported', lambda: False)())
+
+
 class FastOverlapNet:
     """
     Batched, no-grad inference of a (trained) OverlapNet on CPU.
 
     rows_per_block: left columns of differences built at a time (a reused buffer of
     rows x W'/15 x 1920 values, sized to stay in L2). bf16: bfloat16 compute (float32 when
-    False). The weights are copied at construction: build a new instance after changing the
+    False; None: where the CPU has it natively, ``native_bf16``). The weights are copied at construction: build a new instance after changing the
     model's weights. One instance holds one buffer: use one instance per thread.
     """
 
-    def __init__(self, model: OverlapNet, rows_per_block: int = 60, bf16: bool = True):
+    def __init__(self, model: OverlapNet, rows_per_block: int = 60, bf16: bool | None = None):
         self.model = model.eval()
+        if bf16 is None:
+            bf16 = native_bf16()
         self.dtype = torch.bfloat16 if bf16 else torch.float32
         self.rows_per_block = rows_per_block
         self._buffer = torch.empty(0, dtype=self.dtype)
