@@ -39,8 +39,9 @@ class FastOverlapNet:
 
     rows_per_block: left columns of differences built at a time (a reused buffer of
     rows x W'/15 x 1920 values, sized to stay in L2). bf16: bfloat16 compute (float32 when
-    False; None: where the CPU has it natively, ``native_bf16``). The weights are copied at construction: build a new instance after changing the
-    model's weights. One instance holds one buffer: use one instance per thread.
+    False; None: where the CPU has it natively, ``native_bf16``). The weights are copied at
+    construction: build a new instance after changing the model's weights. One instance
+    holds one buffer: use one instance per thread.
     """
 
     def __init__(self, model: OverlapNet, rows_per_block: int = 60, bf16: bool | None = None):
