@@ -16,6 +16,11 @@ import os
 import numpy as np
 
 
+def within_range(xyz: np.ndarray, max_range_m: float) -> np.ndarray:
+    """Return the (N, 3) points no farther than ``max_range_m`` from the sensor."""
+    return xyz[np.einsum('ij,ij->i', xyz, xyz) <= max_range_m ** 2]
+
+
 class QueryMap:
     """
     The target of every verification of one query scan, each part built on first use.
@@ -27,8 +32,7 @@ class QueryMap:
     def __init__(self, query_points, config):
         c = self.config = config
         self.threads = c.max_threads or cores()
-        xyz = np.asarray(query_points)[:, :3].astype(np.float64)
-        xyz = xyz[np.einsum('ij,ij->i', xyz, xyz) <= c.max_range_m ** 2]
+        xyz = within_range(np.asarray(query_points)[:, :3].astype(np.float64), c.max_range_m)
         # One library per backend: libgomp's idle threads (small_gicp) spinning beside
         # kiss-icp's TBB ones cost the kiss_icp backend a third of its time.
         self.gicp = c.backend == 'small_gicp'
@@ -41,7 +45,7 @@ class QueryMap:
             from kiss_icp.voxelization import voxel_down_sample
             self.points = voxel_down_sample(xyz, c.query_voxel_m)
         self._tree = self._grid = None
-        self._maps = {}
+        self._maps, self._covariances = {}, False
 
     def __len__(self) -> int:
         return len(self.points)
@@ -70,10 +74,10 @@ class QueryMap:
         """small_gicp's Gaussian voxel map of the points (10-neighbour covariances)."""
         if ('gicp', voxel) not in self._maps:
             import small_gicp
-            if not self._maps.get('covariances'):
+            if not self._covariances:
                 small_gicp.estimate_covariances(self.cloud, self.tree, num_neighbors=10,
                                                 num_threads=self.threads)
-                self._maps['covariances'] = True
+                self._covariances = True
             voxel_map = small_gicp.GaussianVoxelMap(voxel)
             voxel_map.insert(self.cloud)
             self._maps['gicp', voxel] = voxel_map

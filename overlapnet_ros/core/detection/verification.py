@@ -18,7 +18,8 @@ from typing import Literal
 
 import numpy as np
 from overlapnet_ros.core.detection.registration import (kiss_icp_stages, QueryMap,
-                                                        small_gicp_stages, translation_search)
+                                                        small_gicp_stages, translation_search,
+                                                        within_range)
 from overlapnet_ros.core.detection.remote import Remote
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
@@ -153,9 +154,8 @@ class Verifier:
     def _crop_voxelise(self, xyz: np.ndarray, voxel: float) -> np.ndarray:
         """(M, 3) float64 points within max_range_m, one per voxel."""
         from kiss_icp.voxelization import voxel_down_sample
-        xyz = xyz.astype(np.float64)
-        xyz = xyz[np.einsum('ij,ij->i', xyz, xyz) <= self.config.max_range_m ** 2]
-        return voxel_down_sample(xyz, voxel)
+        return voxel_down_sample(within_range(xyz.astype(np.float64), self.config.max_range_m),
+                                 voxel)
 
     def verify(self, query_points: np.ndarray | None, candidate_points: np.ndarray,
                yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None,
