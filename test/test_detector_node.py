@@ -237,6 +237,10 @@ def test_node_skips_malformed_clouds_publishes_odometry_and_closes_true_loops(
         for key in ('intake_ms_p50', 'intake_ms_p95', 'intake_ms_max', 'search_ms_p50',
                     'search_ms_p95', 'search_ms_max', 'heads_ms_max', 'verify_ms_max'):
             assert float(values[key]) > 0, key
+        # memory by process: the node holds the model (> 100 MB), each child its library
+        assert float(values['rss_mb']) > 100
+        assert 20 < float(values['rss_mb_odometry_process']) < float(values['rss_mb'])
+        assert 20 < float(values['rss_mb_verification_process']) < float(values['rss_mb'])
 
         # Odometry: KISS-ICP on the real scans, against KITTI's ground truth.
         assert [stamp_to_seconds(m.header.stamp) for m in io.odometry] == pytest.approx(

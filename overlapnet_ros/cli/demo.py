@@ -95,7 +95,7 @@ def run(args) -> int:
         'ate_m': {'odometry': ate_odometry, 'pose_graph': ate_graph},
         'detector': {k: diag.get(k) for k in sorted(diag) if k.startswith(
             ('scans_', 'candidates', 'heads', 'icp', 'loops', 'intake_ms', 'search_ms',
-             'odometry_ms', 'queue_wait_ms', 'verify_ms', 'loop_ms'))},
+             'odometry_ms', 'queue_wait_ms', 'verify_ms', 'loop_ms', 'rss_mb'))},
         'exit_codes': run_result['exit_codes'], 'replay': run_result['replay'],
         'wall_s': round(time.perf_counter() - start, 1),
     }

@@ -9,6 +9,7 @@ roll, pitch, yaw), stamps float seconds, latencies milliseconds.
 """
 
 from collections import deque
+from pathlib import Path
 import threading
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -211,6 +212,17 @@ def model_fields(cloud, channels, encoding: str = 'semantic_kitti'):
                   'geometric default)')
 
 
+def resident_mb(pid='self') -> float:
+    """Resident memory (MB) of one process, from /proc; NaN where it cannot be read."""
+    try:
+        status = Path(f'/proc/{pid}/status').read_text()
+    except OSError:  # gone, or not Linux
+        return float('nan')
+    kb = next((line.split()[1] for line in status.splitlines() if line.startswith('VmRSS')),
+              'nan')
+    return round(float(kb) / 1024, 1)
+
+
 def node_values(node, refused) -> dict:
     """Return the detector node's counters and latency percentiles (ms) for /diagnostics."""
     d, w = node.detector, node.worker
@@ -237,6 +249,11 @@ def node_values(node, refused) -> dict:
               'heads_evaluated': d.counters['evaluated'], 'icp_accepted': stats.accepted,
               'icp_rejected': stats.verified - stats.accepted,
               'loops_published': node.counts['loops_published']}
+    # memory by process: the node, and its KISS-ICP and verification children if any
+    values['rss_mb'] = resident_mb()
+    for name, part in (('odometry', d.odometry), ('verification', d.verifier)):
+        if getattr(part, 'pid', None):
+            values[f'rss_mb_{name}_process'] = resident_mb(part.pid)
     if hasattr(d.odometry, 'stats'):
         values['odometry_messages'] = d.odometry.stats.messages
         values['odometry_messages_refused'] = d.odometry.stats.messages_refused

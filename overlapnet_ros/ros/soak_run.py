@@ -18,29 +18,29 @@ import time
 import numpy as np
 from overlapnet_ros.ros.demo_run import (collecting, node_environment, start_node, stop_node,
                                          wait_for_pose_graph)
+from overlapnet_ros.ros.detector_messages import resident_mb
 
 DETECTOR_KEYS = ('scans_received', 'scans_tracked', 'scans_searched', 'scans_dropped_load',
                  'scans_dropped_odometry', 'odometry_queue_length', 'cache_entries',
                  'loops_published', 'scans_stale_stamp', 'scans_odometry_rejected',
-                 'intake_ms_p95', 'search_ms_p95', 'odometry_ms_p95')
+                 'intake_ms_p95', 'search_ms_p95', 'odometry_ms_p95', 'rss_mb',
+                 'rss_mb_odometry_process', 'rss_mb_verification_process')
 GRAPH_KEYS = ('odometry_nodes', 'loops_received', 'loops_added', 'loops_rejected',
               'last_update_ms')
 
 
 def tree_rss_mb(pid: int) -> float:
     """Resident memory (MB) of a process and its descendants, from /proc."""
-    total, todo = 0, [pid]
+    total, todo = 0.0, [pid]
     while todo:
         current = todo.pop()
         try:
-            status = Path(f'/proc/{current}/status').read_text()
             for task in Path(f'/proc/{current}/task').iterdir():
                 todo += [int(c) for c in (task / 'children').read_text().split()]
         except OSError:  # gone meanwhile
             continue
-        total += next(int(line.split()[1]) for line in status.splitlines()
-                      if line.startswith('VmRSS'))
-    return total / 1024
+        total += np.nan_to_num(resident_mb(current))
+    return total
 
 
 def soak(bag: Path, out: Path, minutes: float, rate: float, every_s: float,
@@ -98,8 +98,9 @@ def _sample(bag, out, minutes, rate, every_s, detector_params, report, env, coll
 def summarise(samples: list) -> dict:
     """Medians of the first and last third of the samples, and the final counters."""
     third = max(len(samples) // 3, 1)
-    keys = ('rss_mb_detector', 'rss_mb_pose_graph', 'intake_ms_p95', 'search_ms_p95',
-            'graph_last_update_ms')
+    keys = ('rss_mb_detector', 'rss_mb', 'rss_mb_odometry_process',
+            'rss_mb_verification_process', 'rss_mb_pose_graph', 'intake_ms_p95',
+            'search_ms_p95', 'graph_last_update_ms')
     out = {}
     for key in keys:
         values = [s[key] for s in samples if key in s]

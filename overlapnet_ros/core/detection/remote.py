@@ -74,6 +74,11 @@ class Remote:
             raise RuntimeError(f'{self.name}: {value}')
         return value
 
+    @property
+    def pid(self) -> int | None:
+        """Return the child's process id; None once it has stopped."""
+        return self._process.pid if self._process.is_alive() else None
+
     def close(self):
         """Stop the child (idempotent)."""
         if self._process.is_alive():

@@ -264,6 +264,11 @@ class ProcessVerifier(Verifier):
         self._sent_key = query_key
         return self._record(result)
 
+    @property
+    def pid(self) -> int | None:
+        """Return the child's process id (None once stopped), for its memory apart."""
+        return self._remote.pid
+
     def close(self):
         """Stop the child (idempotent)."""
         self._remote.close()

@@ -23,6 +23,11 @@ class ProcessOdometry:
         points = np.ascontiguousarray(np.asarray(points_xyz)[:, :3], dtype=np.float32)
         return self._remote.call('update', points, float(stamp), point_times)
 
+    @property
+    def pid(self) -> int | None:
+        """Return the child's process id (None once stopped), for its memory apart."""
+        return self._remote.pid
+
     def close(self):
         """Stop the child (idempotent)."""
         self._remote.close()
