@@ -23,13 +23,17 @@ N_ENTRIES, K, REPEATS = 5000, 10, 30
 
 
 @pytest.mark.benchmark
-def test_benchmark_two_stage_search_on_5000_entries(kitti_dir):
+@pytest.mark.parametrize('worker_process', [False, True], ids=['icp_in_process',
+                                                               'icp_in_child'])
+def test_benchmark_two_stage_search_on_5000_entries(kitti_dir, worker_process):
+    """The ICP in-process, or in a child process as the node runs it (its default)."""
     if not default_weights_path().is_file():
         pytest.skip('no shipped model')
     torch.manual_seed(0)
     detector = LoopDetector(DetectorConfig.model_validate(
         {'selector': {'gate': 'none', 'descriptor_top_k': K, 'exclude_recent': 0},
-         'odometry': {'source': 'none'}, 'threads': 0}))
+         'odometry': {'source': 'none'}, 'threads': 1,  # the node's default
+         'verification': {'worker_process': worker_process}}))
     cache, rng = detector.cache, np.random.default_rng(0)
     assert cache.descriptor_dim, 'the shipped model has a descriptor head'
     shape = cache.feature_shape
@@ -59,8 +63,11 @@ def test_benchmark_two_stage_search_on_5000_entries(kitti_dir):
         detector.heads.describe(query.feature)
         describe.append(1e3 * (time.perf_counter() - tick))
     total = np.sum([stages[s] for s in stages], axis=0)
+    detector.close()
+    where = 'in a child process' if worker_process else 'in-process'
     print(f'\ntwo-stage search, {N_ENTRIES} cached entries, k = {K}, {REPEATS} queries '
-          f'({torch.get_num_threads()} torch threads); ICP accepted: {result.accepted}')
+          f'({torch.get_num_threads()} torch threads, ICP {where}); ICP accepted: '
+          f'{result.accepted}')
     for name, values in list(stages.items()) + [('end to end', total)]:
         print(f'  {name:12s} p50 {np.median(values):7.1f} ms, p95 '
               f'{np.percentile(values, 95):7.1f} ms')
