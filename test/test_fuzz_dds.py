@@ -28,6 +28,7 @@ from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
 from overlapnet_ros.data.kitti import KittiSequence
 from overlapnet_ros.ros.messages import (loop_closure_to_message, pose_to_matrix,
                                          seconds_to_stamp, stamp_to_seconds)
+from overlapnet_ros.ros.soak_run import tree_rss_mb
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -57,21 +58,6 @@ def start(module, params_file, log_path, *params):
         args += ['-p', param]
     with open(log_path, 'w') as log:
         return subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT)
-
-
-def rss_mb(process) -> float:
-    """Resident memory of a process and its children (the worker processes), MB."""
-    pids = [process.pid] + [int(p) for p in subprocess.run(
-        ['pgrep', '-P', str(process.pid)], capture_output=True, text=True).stdout.split()]
-    total = 0
-    for pid in pids:
-        try:
-            status = Path(f'/proc/{pid}/status').read_text()
-        except OSError:
-            continue
-        total += int(next(line.split()[1] for line in status.splitlines()
-                          if line.startswith('VmRSS')))
-    return total / 1024
 
 
 class Fuzzer:
@@ -220,7 +206,7 @@ def test_nodes_survive_fuzz_over_dds_and_keep_the_valid_stream(tmp_path, kitti_d
             # odometry stamped after it (else the valid message would arrive out of order)
             spin_until(executor, lambda: caught_up(k), 120, 'the pose graph', detector)
             for name, process in (('detector', detector), ('pose_graph', graph)):
-                rss.setdefault(name, []).append(rss_mb(process))
+                rss.setdefault(name, []).append(tree_rss_mb(process.pid))
             if k == len(order) - 1:
                 break
             in_gap, i = -(-MESSAGES // (len(order) - 1)), -1
@@ -264,7 +250,7 @@ def test_nodes_survive_fuzz_over_dds_and_keep_the_valid_stream(tmp_path, kitti_d
             executor.spin_once(timeout_sec=0.05)
         for name, process in (('detector', detector), ('pose_graph', graph)):
             assert process.poll() is None, f'{name} died:\n{logs[name].read_text()[-3000:]}'
-            rss[name].append(rss_mb(process))
+            rss[name].append(tree_rss_mb(process.pid))
         d, g = diagnostics['detector'], diagnostics['pose_graph']
         print(f'\n{sum(sent.values())} bad messages by kind: {dict(sorted(sent.items()))}')
         print('detector:', {k: v for k, v in d.items() if k.startswith('scans_')})
