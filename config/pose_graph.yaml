@@ -21,6 +21,7 @@ pose_graph:
     path_period_s: 1.0                     # 0: publish the path after every update
     path_max_poses: 2000                   # a longer path is thinned (every k-th + newest)
     diagnostics_period_s: 1.0
+    heap_trim_period_s: 10.0               # give free heap pages back (malloc_trim); 0: never
     # Loop factors: robust kernel (cauchy | huber), width in loop-noise standard deviations
     robust_kernel: huber
     robust_kernel_width: 1.345

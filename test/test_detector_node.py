@@ -241,6 +241,7 @@ def test_node_skips_malformed_clouds_publishes_odometry_and_closes_true_loops(
         assert float(values['rss_mb']) > 100
         assert 20 < float(values['rss_mb_odometry_process']) < float(values['rss_mb'])
         assert 20 < float(values['rss_mb_verification_process']) < float(values['rss_mb'])
+        assert 10 < float(values['heap_in_use_mb']) < float(values['rss_mb'])
 
         # Odometry: KISS-ICP on the real scans, against KITTI's ground truth.
         assert [stamp_to_seconds(m.header.stamp) for m in io.odometry] == pytest.approx(

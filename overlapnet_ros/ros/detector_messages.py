@@ -16,6 +16,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Point
 from nav_msgs.msg import Odometry
 import numpy as np
+from overlapnet_ros.core.detection import heap
 from overlapnet_ros.ros.messages import diagnostic_status, matrix_to_pose, seconds_to_stamp
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA, Float64MultiArray
@@ -251,6 +252,7 @@ def node_values(node, refused) -> dict:
               'loops_published': node.counts['loops_published']}
     # memory by process: the node, and its KISS-ICP and verification children if any
     values['rss_mb'] = resident_mb()
+    values['heap_in_use_mb'] = heap.in_use_mb()  # of it, the C heap really in use
     for name, part in (('odometry', d.odometry), ('verification', d.verifier)):
         if getattr(part, 'pid', None):
             values[f'rss_mb_{name}_process'] = resident_mb(part.pid)

@@ -21,6 +21,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
+from overlapnet_ros.core.detection import heap
 from overlapnet_ros.core.detection.detector import LoopDetector
 from overlapnet_ros.core.detection.scans import EmbeddedScan, TrackedScan
 # The node's search thread; test_benchmark_detector imports it from here by this name.
@@ -105,6 +106,8 @@ class DetectorNode(Node):
         self.create_subscription(PointCloud2, s.cloud_topic, self._on_cloud,
                                  cloud_qos(s.cloud_reliability, s.cloud_depth))
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics)
+        if s.heap_trim_period_s:
+            self.create_timer(s.heap_trim_period_s, heap.trim)
         c = config.selector
         self.get_logger().info(
             f'detector: {s.cloud_topic} -> {s.loop_topic}; odometry {source}, gate {c.gate} '

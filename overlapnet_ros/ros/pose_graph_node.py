@@ -22,6 +22,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 import numpy as np
+from overlapnet_ros.core.detection import heap
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
 from overlapnet_ros.core.mapping.trajectory import write_trajectory
 from overlapnet_ros.ros.messages import (diagnostic_status, loop_closure_from_message,
@@ -71,6 +72,9 @@ class NodeConfig(BaseModel):
         'the newest), so that its cost stays bounded on a long run (20,000 poses: 0.33 s a '
         'message); the saved trajectories keep every pose')
     diagnostics_period_s: float = Field(1.0, gt=0, description='seconds between diagnostics')
+    heap_trim_period_s: float = Field(
+        10.0, ge=0, description="seconds between giving the C heap's free pages back "
+        '(malloc_trim; glibc); 0: never')
 
 
 # What a bad message's error says -> the kind it is counted as (bad_<topic>_<kind>).
@@ -119,6 +123,8 @@ class PoseGraphNode(Node):
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics)
         if s.path_period_s > 0:
             self.create_timer(s.path_period_s, self._publish_path)
+        if s.heap_trim_period_s > 0:
+            self.create_timer(s.heap_trim_period_s, heap.trim)
         tf = 'and /tf' if self.tf_broadcaster else '(no /tf: tf2_ros not importable or off)'
         self.get_logger().info(
             f'pose graph: {s.odometry_topic} + {s.loop_topic} -> {s.path_topic}, map -> odom on '

@@ -24,7 +24,7 @@ DETECTOR_KEYS = ('scans_received', 'scans_tracked', 'scans_searched', 'scans_dro
                  'scans_dropped_odometry', 'odometry_queue_length', 'cache_entries',
                  'loops_published', 'scans_stale_stamp', 'scans_odometry_rejected',
                  'intake_ms_p95', 'search_ms_p95', 'odometry_ms_p95', 'rss_mb',
-                 'rss_mb_odometry_process', 'rss_mb_verification_process')
+                 'rss_mb_odometry_process', 'rss_mb_verification_process', 'heap_in_use_mb')
 GRAPH_KEYS = ('odometry_nodes', 'loops_received', 'loops_added', 'loops_rejected',
               'last_update_ms')
 
@@ -99,7 +99,7 @@ def summarise(samples: list) -> dict:
     """Medians of the first and last third of the samples, and the final counters."""
     third = max(len(samples) // 3, 1)
     keys = ('rss_mb_detector', 'rss_mb', 'rss_mb_odometry_process',
-            'rss_mb_verification_process', 'rss_mb_pose_graph', 'intake_ms_p95',
+            'rss_mb_verification_process', 'heap_in_use_mb', 'rss_mb_pose_graph', 'intake_ms_p95',
             'search_ms_p95', 'graph_last_update_ms')
     out = {}
     for key in keys:

@@ -6,15 +6,23 @@ verification 100-500 ms), and so stall the node's other threads. ``Remote`` buil
 in a child process (spawned: forking a process with DDS threads is unsafe) and forwards
 method calls over a pipe; the caller blocks in ``recv``, which releases the GIL. Results,
 arguments and errors travel by pickle; an exception in the child is raised in the caller as
-a RuntimeError carrying its message, and the child goes on.
+a RuntimeError carrying its message, and the child goes on. Between requests, at most every
+``trim_period_s``, the child gives its C heap's free pages back (``heap.trim``): KISS-ICP's
+voxel map and the verification's temporaries otherwise keep the memory they once peaked at.
 """
 
 import importlib
 import multiprocessing
 import os
+import time
+
+from overlapnet_ros.core.detection import heap
+
+TRIM_PERIOD_S = 10.0  # the default; the node's own heap: heap_trim_period_s
 
 
-def _serve(connection, factory: str, args: tuple, niceness: int = 0):
+def _serve(connection, factory: str, args: tuple, niceness: int = 0,
+           trim_period_s: float = TRIM_PERIOD_S):
     """Child: build ``factory(*args)``, then answer (method, args) requests until None."""
     try:
         if niceness:
@@ -25,7 +33,11 @@ def _serve(connection, factory: str, args: tuple, niceness: int = 0):
     except Exception as error:  # a bad configuration: say so to the parent
         connection.send(('error', f'{type(error).__name__}: {error}'))
         return
+    trimmed = time.monotonic()
     while True:
+        if time.monotonic() - trimmed >= trim_period_s and not connection.poll():
+            heap.trim()  # while no request waits
+            trimmed = time.monotonic()
         try:
             request = connection.recv()
         except EOFError:  # the parent went away
@@ -43,13 +55,18 @@ class Remote:
     """``factory(*args)`` ('module:callable') built in a child process; ``call`` its methods."""
 
     def __init__(self, factory: str, args: tuple = (), name: str = 'remote',
-                 start_timeout_s: float = 60.0, niceness: int = 0):
-        """niceness: added to the child's (os.nice): it then yields the CPU to the rest."""
+                 start_timeout_s: float = 60.0, niceness: int = 0,
+                 trim_period_s: float = TRIM_PERIOD_S):
+        """
+        niceness: added to the child's (os.nice): it then yields the CPU to the rest.
+
+        trim_period_s: least seconds between two ``heap.trim`` in the child (inf: never).
+        """
         self.name = name
         context = multiprocessing.get_context('spawn')
         self._connection, child = context.Pipe()
         self._process = context.Process(target=_serve, name=name, daemon=True,
-                                        args=(child, factory, args, niceness))
+                                        args=(child, factory, args, niceness, trim_period_s))
         self._process.start()
         child.close()
         if not self._connection.poll(start_timeout_s):
