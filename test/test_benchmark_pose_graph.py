@@ -1,18 +1,23 @@
 """
-Pose-graph speed (opt-in: ``pytest -m benchmark -s``): 5,000 nodes and 100 loops.
+Pose-graph speed (opt-in: ``pytest -m benchmark -s``): 5,000 nodes, and thousands of loops.
 
-Five laps of a 250 m square, 1 m steps, odometry drifting ~0.4 % (yaw bias and noise);
-every 40th node of laps 2-5 closes a loop on lap 1. Each step is what the node does per
-message: ``add_odometry`` and, where one closes, ``add_loop`` (gate, update, residual test).
+Then how ``add_loop`` grows as loops accumulate, as in a long soak.
+
+Laps of a 250 m square, 1 m steps, odometry drifting ~0.4 % (yaw bias and noise). Each step
+is what the node does per message: ``add_odometry`` and, where one closes, ``add_loop``
+(gate, update, consistency or residual test).
 """
 
+import os
 import time
 
 import numpy as np
+from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
 from overlapnet_ros.core.mapping.trajectory import ate_rmse
 import pytest
-from test_pose_graph import drifted, DT, ODOMETRY_COV, record, square_route, true_loops
+from test_pose_graph import (drifted, DT, ODOMETRY_COV, record, se3, square_route,
+                             true_loops)
 
 
 @pytest.mark.benchmark
@@ -57,3 +62,37 @@ def test_benchmark_pose_graph_5000_nodes_100_loops(kernel, consistency):
     print(f'  ATE odometry {ate_rmse(odometry, gt):.2f} m -> {ate_rmse(poses, gt):.3f} m')
     assert graph.stats.loops_added == len(loop_steps)
     assert step_ms.mean() < 10.0
+
+
+@pytest.mark.benchmark
+def test_benchmark_pose_graph_add_loop_with_thousands_of_loops():
+    """
+    Time add_loop over OVERLAPNET_GRAPH_LAPS laps (default 8) of 1,000 nodes.
+
+    Every 3rd node from lap 2 on closes a loop on the lap before, as a looped soak does;
+    the shipped PoseGraphConfig.
+    """
+    laps = int(os.environ.get('OVERLAPNET_GRAPH_LAPS', '8'))
+    rng = np.random.default_rng(0)
+    gt, per_lap = square_route(side=250, laps=laps)
+    odometry = drifted(gt, rng, yaw_bias=5e-5, sigma_r=0.001)
+    loops = {}
+    for query in range(per_lap, len(gt), 3):
+        match, noise = query - per_lap, se3(rng.normal(0, 0.005), rng.normal(0, 0.05, 3))
+        loops[query] = (query, match, lie.inverse(gt[match]) @ gt[query] @ noise)
+    graph = PoseGraph(PoseGraphConfig())
+    loop_ms = []
+    print(f'\nadd_loop, shipped config ({graph.config.loop_consistency}, '
+          f'{graph.config.robust_kernel}), by block of 333 loops:')
+    for k, pose in enumerate(odometry):
+        graph.add_odometry(k * DT, pose, ODOMETRY_COV)
+        if k in loops:
+            start = time.perf_counter()
+            graph.add_loop(record(*loops[k]))
+            loop_ms.append(1e3 * (time.perf_counter() - start))
+            if len(loop_ms) % 333 == 0:
+                block = np.array(loop_ms[-333:])
+                print(f'  {k + 1:5d} nodes, {len(loop_ms):5d} loops: median '
+                      f'{np.median(block):6.1f} ms, p95 {np.percentile(block, 95):6.1f}, '
+                      f'max {block.max():6.1f}')
+    assert graph.stats.loops_added == len(loops)

@@ -40,10 +40,11 @@ class LoopUpkeep:
         self._vertices[key] = loop
         self._pcm.add(key, loop.match, loop.query, loop.measured.matrix(), loop.cov,
                       self._nodes)
-        active = {key for key, v in self._vertices.items() if self._is_active(v)}
+        # By identity, in one pass each: a vertex is active while its factor is in _loops.
+        index_of = {id(factor): i for i, factor in self._loops.items()}
+        active = {key for key, v in self._vertices.items() if id(v) in index_of}
         clique = self._pcm.max_clique(keep=active)
-        leave = [i for i, f in self._loops.items()
-                 if any(f is self._vertices[k] for k in active - clique)]
+        leave = [index_of[id(self._vertices[k])] for k in active - clique]
         if leave:
             try:
                 self._update(remove=leave)
