@@ -38,3 +38,21 @@ def test_summary_compares_the_first_and_last_third_of_each_process():
     assert out['rss_mb_odometry_process']['last_third_median'] == 314.0
     assert 'rss_mb_verification_process' not in out  # not sampled: not reported
     assert out['final'] == samples[-1]
+
+
+def test_summary_past_the_cache_bound_gives_each_memory_its_slope():
+    # the cache fills for 5 samples, then holds 100 entries; the node grows 3 MB a minute,
+    # the KISS-ICP child only until the middle of that span, then stays flat
+    samples = [{'t_s': 60.0 * k, 'cache_entries': min(20 * k, 100), 'rss_mb': 500.0 + 3 * k,
+                'rss_mb_odometry_process': 300.0 + min(k, 9), 'search_ms_p95': 100.0 + k}
+               for k in range(14)]
+    out = summarise(samples, bound=100)
+    assert out['bound_reached_min'] == 5.0 and out['past_bound']['minutes'] == 8.0
+    node, child = out['past_bound']['rss_mb'], out['past_bound']['rss_mb_odometry_process']
+    assert node['slope_mb_per_min'] == node['second_half_slope_mb_per_min'] == 3.0
+    assert (node['min'], node['max']) == (515.0, 539.0)
+    assert child['slope_mb_per_min'] > 0.3 and child['second_half_slope_mb_per_min'] == 0.0
+    assert out['past_bound']['search_ms_p95'] == {'first_quarter_median': 105.5,
+                                                  'last_quarter_median': 112.5}
+    assert 'past_bound' not in summarise(samples, bound=101)  # never reached
+    assert 'past_bound' not in summarise(samples)

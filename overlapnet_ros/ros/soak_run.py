@@ -51,7 +51,8 @@ def soak(bag: Path, out: Path, minutes: float, rate: float, every_s: float,
         samples, codes = _sample(bag, out, minutes, rate, every_s, detector_params, report,
                                  env, collector)
     summary = {'minutes': minutes, 'rate': rate, 'samples': len(samples),
-               'exit_codes': codes, **summarise(samples)}
+               'exit_codes': codes,
+               **summarise(samples, detector_params.get('cache.max_entries'))}
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -95,18 +96,49 @@ def _sample(bag, out, minutes, rate, every_s, detector_params, report, env, coll
     return samples, codes
 
 
-def summarise(samples: list) -> dict:
-    """Medians of the first and last third of the samples, and the final counters."""
+MEMORY_KEYS = ('rss_mb_detector', 'rss_mb', 'rss_mb_odometry_process',
+               'rss_mb_verification_process', 'heap_in_use_mb', 'rss_mb_pose_graph')
+LATENCY_KEYS = ('intake_ms_p95', 'search_ms_p95', 'graph_last_update_ms')
+
+
+def summarise(samples: list, bound: int | None = None) -> dict:
+    """
+    Summarise the samples: medians of their first and last third, and the final counters.
+
+    Once the cache holds ``bound`` entries, also each memory's range and slope past it (MB a
+    minute, over all of that span and over its second half) and each latency's first and
+    last quarter there.
+    """
     third = max(len(samples) // 3, 1)
-    keys = ('rss_mb_detector', 'rss_mb', 'rss_mb_odometry_process',
-            'rss_mb_verification_process', 'heap_in_use_mb', 'rss_mb_pose_graph', 'intake_ms_p95',
-            'search_ms_p95', 'graph_last_update_ms')
     out = {}
-    for key in keys:
+    for key in MEMORY_KEYS + LATENCY_KEYS:
         values = [s[key] for s in samples if key in s]
         if values:
             out[key] = {'first_third_median': float(np.median(values[:third])),
                         'last_third_median': float(np.median(values[-third:])),
                         'max': float(max(values))}
+    past = [s for s in samples if bound is not None and s.get('cache_entries', 0) >= bound]
+    if len(past) >= 4:
+        out['bound_reached_min'] = round(past[0]['t_s'] / 60.0, 1)
+        out['past_bound'] = {'minutes': round((past[-1]['t_s'] - past[0]['t_s']) / 60.0, 1),
+                             **_past_bound(past)}
     out['final'] = samples[-1] if samples else {}
+    return out
+
+
+def _past_bound(past: list) -> dict:
+    out, quarter = {}, len(past) // 4
+    for key in MEMORY_KEYS:
+        rows = np.array([(s['t_s'] / 60.0, s[key]) for s in past if key in s])
+        if len(rows) >= 4:
+            half = rows[len(rows) // 2:]
+            out[key] = {'min': float(rows[:, 1].min()), 'max': float(rows[:, 1].max()),
+                        'slope_mb_per_min': round(float(np.polyfit(*rows.T, 1)[0]), 2),
+                        'second_half_slope_mb_per_min':
+                            round(float(np.polyfit(*half.T, 1)[0]), 2)}
+    for key in LATENCY_KEYS:
+        values = [s[key] for s in past if key in s]
+        if len(values) >= 4:
+            out[key] = {'first_quarter_median': float(np.median(values[:quarter])),
+                        'last_quarter_median': float(np.median(values[-quarter:]))}
     return out

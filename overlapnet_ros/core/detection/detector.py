@@ -17,7 +17,6 @@ Three stages, so a node can keep scan intake and odometry off the loop search:
 ``process(points, stamp)`` runs all three. Offline evaluation uses the same object.
 """
 
-import ctypes
 from datetime import datetime
 import logging
 from pathlib import Path
@@ -26,6 +25,7 @@ import time
 from typing import Literal
 
 import numpy as np
+from overlapnet_ros.core.detection import heap
 from overlapnet_ros.core.detection.admission import StampGuard
 from overlapnet_ros.core.detection.checkpoints import (CheckpointError, CheckpointStore,
                                                        model_fingerprint)
@@ -43,15 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field
 import torch
 
 LOG = logging.getLogger(__name__)
-TRIM_EVERY = 100  # tracked scans between heap trims (release_freed_memory)
-
-
-def release_freed_memory():
-    """Hand freed heap pages back to the OS (glibc's malloc_trim; a no-op elsewhere)."""
-    try:
-        ctypes.CDLL('libc.so.6').malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
+TRIM_EVERY = 100  # tracked scans between heap trims (heap.trim; the node trims on a timer too)
 
 
 class DetectorConfig(BaseModel):
@@ -170,7 +162,7 @@ class LoopDetector:
         if self.counters['tracked'] % TRIM_EVERY == 0:
             # per-scan clouds and tensors of varying size leave freed heap pages behind:
             # after 700 scans of a drive, RSS 637 MB without, 476-509 MB with (README)
-            release_freed_memory()
+            heap.trim()
         return TrackedScan(scan, estimate, pose, cov, odometry_ms)
 
     def search(self, scan: EmbeddedScan | TrackedScan) -> SearchResult:

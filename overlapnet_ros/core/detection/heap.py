@@ -26,9 +26,10 @@ def _glibc():
     try:
         libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6')
         libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
-        libc.mallinfo2.restype = _Mallinfo2  # glibc >= 2.33
-    except (OSError, AttributeError):  # musl, or an older glibc
+    except (OSError, AttributeError):  # not glibc (musl)
         return None
+    if hasattr(libc, 'mallinfo2'):  # glibc >= 2.33
+        libc.mallinfo2.restype = _Mallinfo2
     return libc
 
 
@@ -42,7 +43,7 @@ def trim() -> bool:
 
 def in_use_mb() -> float:
     """C heap in use (MB): allocated chunks in all arenas plus mmap-ed blocks; NaN off glibc."""
-    if _LIBC is None:
+    if _LIBC is None or not hasattr(_LIBC, 'mallinfo2'):
         return float('nan')
     info = _LIBC.mallinfo2()
     return round((info.uordblks + info.hblkhd) / 2 ** 20, 1)
