@@ -10,8 +10,10 @@ after (the defaults: uint8 embeddings, 0.75 m float16 clouds, a scan per metre o
 - peak RSS of ``LoopDetector`` with the default config (threads 1, as the node) over one
   simulated drive as long as KITTI 00 (4,541 scans: the default route four times round in
   one town, its loops revisited again and again), in a fresh process, sampled every 100
-  scans. ``OVERLAPNET_MEMORY_SCANS`` shortens the drive; the RSS growth per scan over the
-  second half of a shorter run is then extrapolated to 4,541 scans.
+  scans, with the C heap really in use beside the RSS (``heap.in_use_mb``: a leak raises
+  both, free memory that the allocator keeps only the RSS). ``OVERLAPNET_MEMORY_SCANS``
+  shortens the drive; the RSS growth per scan over the second half of a shorter run is then
+  extrapolated to 4,541 scans.
 
 Run: ``pytest -m benchmark -s test/test_benchmark_memory.py``.
 """
@@ -55,6 +57,7 @@ def _status_mb() -> dict:
 
 def drive(path: str, n_scans: int):
     """Run the default pipeline over the long drive; append a JSON sample per 100 scans."""
+    from overlapnet_ros.core.detection import heap
     from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
     from overlapnet_ros.data.simulator import SimulatedSequence
     sequence = SimulatedSequence(long_drive(n_scans))
@@ -64,7 +67,8 @@ def drive(path: str, n_scans: int):
     with open(path, 'w') as out:
         def sample(scans):
             cache = detector.cache
-            row = {'scans': scans, **_status_mb(), 'entries': len(cache),
+            row = {'scans': scans, **_status_mb(), 'heap_mb': heap.in_use_mb(),
+                   'entries': len(cache),
                    'cache_mb': len(cache) * cache.bytes_per_entry / 1e6,
                    'clouds_mb': detector.scans.nbytes / 1e6, 'loops': loops,
                    'elapsed_s': time.perf_counter() - start,
@@ -139,21 +143,27 @@ def test_benchmark_peak_rss_of_a_kitti_00_long_drive(tmp_path):
             f'import test_benchmark_memory as b; b.drive({str(samples_path)!r}, {n_scans})')
     subprocess.run([sys.executable, '-c', code], check=True)
     samples = [json.loads(line) for line in samples_path.read_text().splitlines()]
-    print(f'\n{"scans":>6s} {"RSS MB":>7s} {"peak MB":>8s} {"entries":>7s} {"cache MB":>8s} '
+    print(f'\n{"scans":>6s} {"RSS MB":>7s} {"peak MB":>8s} {"heap MB":>7s} {"entries":>7s} '
+          f'{"cache MB":>8s} '
           f'{"clouds MB":>9s} {"loops":>5s} {"s":>6s}  ms per scan (last 100)')
     for s in samples[::5] + ([samples[-1]] if (len(samples) - 1) % 5 else []):
         ms = ' '.join(f'{k} {v:.0f}' for k, v in s['ms'].items())
-        print(f'{s["scans"]:6d} {s["VmRSS"]:7.0f} {s["VmHWM"]:8.0f} {s["entries"]:7d} '
+        print(f'{s["scans"]:6d} {s["VmRSS"]:7.0f} {s["VmHWM"]:8.0f} {s["heap_mb"]:7.0f} '
+              f'{s["entries"]:7d} '
               f'{s["cache_mb"]:8.1f} {s["clouds_mb"]:9.1f} {s["loops"]:5d} '
               f'{s["elapsed_s"]:6.0f}  {ms}')
     last = samples[-1]
     late = [s for s in samples if s['scans'] >= last['scans'] / 2]
     slope = np.polyfit([s['scans'] for s in late], [s['VmRSS'] for s in late], 1)[0]
+    heaps = np.array([s['heap_mb'] for s in late])  # NaN off glibc >= 2.33
+    heap_slope = (np.polyfit([s['scans'] for s in late], heaps, 1)[0]
+                  if np.isfinite(heaps).all() else float('nan'))
     per_entry = 1e6 * (last['cache_mb'] + last['clouds_mb']) / max(last['entries'], 1)
     peak = last['VmHWM']
     print(f'baseline {samples[0]["VmRSS"]:.0f} MB (model, torch, kiss-icp, simulator scene); '
           f'RSS growth {1e3 * slope:.0f} kB a scan over scans {late[0]["scans"]}-'
-          f'{last["scans"]}; {last["entries"]} of {last["scans"]} scans cached, '
+          f'{last["scans"]} (C heap in use: {1e3 * heap_slope:.0f} kB a scan); '
+          f'{last["entries"]} of {last["scans"]} scans cached, '
           f'{per_entry / 1e3:.1f} kB each (embedding + metadata + cloud); '
           f'peak {peak:.0f} MB after {last["scans"]} scans')
     if last['scans'] < KITTI_00_SCANS:
