@@ -30,6 +30,7 @@ pose_graph:
     # Outlier rejection beyond the kernel: chi-square gate, then PCM or the residual test
     outlier_rejection: true
     loop_consistency: pcm                  # pcm: largest consistent loop set; none: residual test
+    pcm_window: 1000                       # PCM weighs a loop against the latest n; 0: all
     outlier_quantile: 0.999
     # What the odometry message's pose covariance is:
     #   accumulated  the pose covariance since the start, growing message by message (this

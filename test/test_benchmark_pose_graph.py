@@ -67,32 +67,40 @@ def test_benchmark_pose_graph_5000_nodes_100_loops(kernel, consistency):
 @pytest.mark.benchmark
 def test_benchmark_pose_graph_add_loop_with_thousands_of_loops():
     """
-    Time add_loop over OVERLAPNET_GRAPH_LAPS laps (default 8) of 1,000 nodes.
+    Time add_loop and add_odometry over OVERLAPNET_GRAPH_LAPS laps (default 8) of 1,000 nodes.
 
-    Every 3rd node from lap 2 on closes a loop on the lap before, as a looped soak does;
-    the shipped PoseGraphConfig.
+    Every OVERLAPNET_GRAPH_LOOP_EVERY-th node (default 3) from lap 2 on closes a loop on the
+    lap before, as a looped soak does; the shipped PoseGraphConfig, but for
+    OVERLAPNET_GRAPH_PCM_WINDOW where given.
     """
     laps = int(os.environ.get('OVERLAPNET_GRAPH_LAPS', '8'))
+    every = int(os.environ.get('OVERLAPNET_GRAPH_LOOP_EVERY', '3'))
+    window = os.environ.get('OVERLAPNET_GRAPH_PCM_WINDOW')
     rng = np.random.default_rng(0)
     gt, per_lap = square_route(side=250, laps=laps)
     odometry = drifted(gt, rng, yaw_bias=5e-5, sigma_r=0.001)
     loops = {}
-    for query in range(per_lap, len(gt), 3):
+    for query in range(per_lap, len(gt), every):
         match, noise = query - per_lap, se3(rng.normal(0, 0.005), rng.normal(0, 0.05, 3))
         loops[query] = (query, match, lie.inverse(gt[match]) @ gt[query] @ noise)
-    graph = PoseGraph(PoseGraphConfig())
-    loop_ms = []
-    print(f'\nadd_loop, shipped config ({graph.config.loop_consistency}, '
-          f'{graph.config.robust_kernel}), by block of 333 loops:')
+    config = PoseGraphConfig() if window is None else PoseGraphConfig(pcm_window=int(window))
+    graph = PoseGraph(config)
+    loop_ms, odometry_ms = [], []
+    print(f'\nadd_loop, a loop every {every} nodes ({config.loop_consistency}, pcm_window '
+          f'{config.pcm_window}, {config.robust_kernel}), by lap of {per_lap} nodes:')
     for k, pose in enumerate(odometry):
+        start = time.perf_counter()
         graph.add_odometry(k * DT, pose, ODOMETRY_COV)
+        odometry_ms.append(1e3 * (time.perf_counter() - start))
         if k in loops:
             start = time.perf_counter()
             graph.add_loop(record(*loops[k]))
             loop_ms.append(1e3 * (time.perf_counter() - start))
-            if len(loop_ms) % 333 == 0:
-                block = np.array(loop_ms[-333:])
-                print(f'  {k + 1:5d} nodes, {len(loop_ms):5d} loops: median '
-                      f'{np.median(block):6.1f} ms, p95 {np.percentile(block, 95):6.1f}, '
-                      f'max {block.max():6.1f}')
+        if (k + 1) % per_lap == 0 and k >= per_lap:
+            block, steps = np.array(loop_ms[-(per_lap // every):]), odometry_ms[-per_lap:]
+            print(f'  {k + 1:6d} nodes, {len(loop_ms):5d} loops: add_loop median '
+                  f'{np.median(block):6.1f} ms, p95 {np.percentile(block, 95):6.1f}, max '
+                  f'{block.max():6.1f}; add_odometry median {np.median(steps):5.1f}, p95 '
+                  f'{np.percentile(steps, 95):5.1f}')
+    print(f'  ATE odometry {ate_rmse(odometry, gt):.2f} m -> {ate_rmse(graph.poses(), gt):.3f} m')
     assert graph.stats.loops_added == len(loops)

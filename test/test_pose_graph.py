@@ -138,6 +138,25 @@ def test_wrong_loops_are_rejected_and_do_not_wreck_the_map(scenario, kernel, wid
     check_counters(graph)
 
 
+def test_pcm_window_bounds_its_graph_and_keeps_the_loops_that_leave_it(scenario):
+    # 96 loops, 9 of them wrong, through a PCM graph of at most 20: a loop that leaves it
+    # in use stays in the pose graph, a wrong one stays rejected; the map as with all loops.
+    gt, odometry, loops, mixed, wrong, correct = scenario
+    graph = run(odometry, mixed, pcm_window=20)
+    unbounded = run(odometry, mixed, pcm_window=0)
+    assert len(graph._pcm) == 20 and len(graph._vertices) == 20
+    assert len(unbounded._pcm) > 80  # every loop past the chi-square gate
+    rejected = {(round(r.record.t_query / DT), round(r.record.t_match / DT))
+                for r in graph.rejected}
+    assert {(query, match) for query, match, _ in wrong} <= rejected
+    assert graph.stats.loops_added >= len(loops) - len(wrong) - 2
+    ate, ate_unbounded = ate_rmse(graph.poses(), gt), ate_rmse(unbounded.poses(), gt)
+    print(f'\nPCM window 20: ATE {ate:.3f} m, unbounded {ate_unbounded:.3f} m, all-correct '
+          f'{ate_rmse(correct.poses(), gt):.3f} m; {graph.stats.loops_added} loops in use')
+    assert ate < 1.05 * ate_unbounded
+    check_counters(graph)
+
+
 @pytest.mark.parametrize('consistency', ['none', 'pcm'])
 def test_a_wrong_loop_that_passed_the_gate_is_taken_out_again(consistency):
     # A loose odometry covariance lets a 1.5 m-wrong first loop through the gate; the

@@ -40,6 +40,10 @@ class PoseGraphConfig(BaseModel):
         'pcm', description='pcm: keep only the largest set of mutually consistent loops '
         '(pairwise consistency maximisation), which also catches groups of wrong loops that '
         'agree with each other; none: the chi-square tests alone')
+    pcm_window: int = Field(
+        1000, ge=0, description='PCM weighs a new loop against the latest this many loops; '
+        'older ones leave its graph, those in use stay in the pose graph for good (0: all '
+        'loops, a cost per loop that grows without bound)')
     outlier_quantile: float = Field(
         0.999, gt=0, lt=1, description='chi-square (6 dof) quantile for both loop tests')
     relinearize_threshold: float = Field(

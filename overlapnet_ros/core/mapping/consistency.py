@@ -9,6 +9,11 @@ tangent order). The loops kept are the largest set of mutually consistent ones, 
 clique of the consistency graph, found with a greedy heuristic. Per-loop chi-square tests
 cannot see a group of wrong loops that agree with each other; the clique can, once the true
 loops outnumber them.
+
+The graph holds at most ``window`` vertices: the oldest leave it (``forget_oldest``), and
+the caller keeps those in use for good. So a new loop costs O(window), not O(loops so far):
+a looped soak closed 5,000 loops in 30 min, and every test against all of them grew the
+pose graph's update past 300 ms.
 """
 
 import numpy as np
@@ -28,8 +33,9 @@ def _log_tangent(pose: np.ndarray) -> np.ndarray:
 class PairwiseConsistency:
     """The loops seen so far (vertices) and which pairs of them agree (edges)."""
 
-    def __init__(self, threshold: float):
+    def __init__(self, threshold: float, window: int = 0):
         self.threshold = threshold  # chi-square (6 dof) of a consistent cycle
+        self.window = window  # most vertices held; 0: no bound
         self.keys: list = []  # the caller's key per vertex
         self._match = np.zeros(0, int)
         self._query = np.zeros(0, int)
@@ -59,6 +65,17 @@ class PairwiseConsistency:
         self._measured = np.concatenate([self._measured, measured[None]])
         self._cov = np.concatenate([self._cov, cov[None]])
         return int(agree.sum())
+
+    def forget_oldest(self) -> list:
+        """Drop the oldest vertices beyond the window; return their keys."""
+        excess = len(self.keys) - self.window if self.window else 0
+        if excess <= 0:
+            return []
+        gone, self.keys = self.keys[:excess], self.keys[excess:]
+        self._match, self._query = self._match[excess:], self._query[excess:]
+        self._measured, self._cov = self._measured[excess:], self._cov[excess:]
+        self._edges = self._edges[excess:, excess:]
+        return gone
 
     def max_clique(self, keep=()) -> set:
         """

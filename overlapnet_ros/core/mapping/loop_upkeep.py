@@ -36,10 +36,12 @@ class LoopUpkeep:
 
     def _consistent_set(self, loop):
         """PCM: add the loop as a vertex; the graph then holds the largest consistent set."""
-        key = len(self._vertices)
+        key = self._pcm.keys[-1] + 1 if len(self._pcm) else 0  # in order of arrival
         self._vertices[key] = loop
         self._pcm.add(key, loop.match, loop.query, loop.measured.matrix(), loop.cov,
                       self._nodes)
+        for old in self._pcm.forget_oldest():  # in use: kept for good; else rejected for good
+            self._vertices.pop(old)
         # By identity, in one pass each: a vertex is active while its factor is in _loops.
         index_of = {id(factor): i for i, factor in self._loops.items()}
         active = {key for key, v in self._vertices.items() if id(v) in index_of}

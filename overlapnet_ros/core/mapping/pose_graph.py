@@ -62,8 +62,9 @@ class PoseGraph(LoopUpkeep):
         self._loops: dict[int, LoopFactor] = {}  # active loop factors by iSAM2 factor index
         self._to_robust: list[int] = []  # Gaussian loop factors to swap on the next update
         self._pending: list[LoopClosure] = []
-        self._pcm = (PairwiseConsistency(self.chi2_threshold) if self.config.outlier_rejection
-                     and self.config.loop_consistency == 'pcm' else None)
+        self._pcm = (PairwiseConsistency(self.chi2_threshold, self.config.pcm_window)
+                     if self.config.outlier_rejection and self.config.loop_consistency == 'pcm'
+                     else None)
         self._vertices: dict[int, LoopFactor] = {}  # PCM vertices by key
         self._poses_cache = None
         self.stats = PoseGraphStats()
