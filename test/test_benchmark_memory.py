@@ -167,7 +167,8 @@ def test_benchmark_peak_rss_of_a_kitti_00_long_drive(tmp_path):
           f'{per_entry / 1e3:.1f} kB each (embedding + metadata + cloud); '
           f'peak {peak:.0f} MB after {last["scans"]} scans')
     if last['scans'] < KITTI_00_SCANS:
-        peak = max(peak, last['VmRSS'] + slope * (KITTI_00_SCANS - last['scans']))
+        growth = max(slope, heap_slope) if np.isfinite(heap_slope) else slope  # RSS is noisy
+        peak = max(peak, last['VmRSS'] + growth * (KITTI_00_SCANS - last['scans']))
         print(f'extrapolated to {KITTI_00_SCANS} scans: peak {peak:.0f} MB')
     assert peak <= TARGET_PEAK_RSS_MB
 
