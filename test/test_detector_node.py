@@ -225,7 +225,8 @@ def test_node_skips_malformed_clouds_publishes_odometry_and_closes_true_loops(
                 defect = malformed_clouds(kitti_scans[0], stamp)[k // 2][1]
                 io.publish_and_wait(executor, defect, 'scans_malformed', process)
         spin_until(executor, lambda: len(io.odometry) == len(order)
-                   and io.count('loops_published') == len(io.loops), 20, 'all messages')
+                   and io.count('loops_published') == len(io.loops) == len(io.markers), 20,
+                   'all messages')
         values = io.values()
         assert process.poll() is None, 'the node died'
         assert values['scans_received'] == str(len(order) + len(defects))
@@ -519,8 +520,9 @@ def check_simulated_loop(ros, tmp_path, weights, *params):
             io.cloud_pub.publish(msg)
         spin_until(executor, lambda: io.count('scans_searched') == len(published), 240,
                    'every scan to be searched', process)
-        spin_until(executor, lambda: len(io.loops) == io.count('loops_published'), 10,
-                   'the loops')
+        # A marker follows its loop: wait for both before the node stops.
+        spin_until(executor, lambda: len(io.loops) == io.count('loops_published')
+                   == len(io.markers), 10, 'the loops and their markers')
         values = io.values()
         code, log = stop(process, log_path)
     finally:
