@@ -129,7 +129,8 @@ def summarise(samples: list, bound: int | None = None) -> dict:
 def _past_bound(past: list) -> dict:
     out, quarter = {}, len(past) // 4
     for key in MEMORY_KEYS:
-        rows = np.array([(s['t_s'] / 60.0, s[key]) for s in past if key in s])
+        rows = np.array([(s['t_s'] / 60.0, s[key]) for s in past
+                         if np.isfinite(s.get(key, np.nan))])  # heap_in_use_mb: NaN off glibc
         if len(rows) >= 4:
             half = rows[len(rows) // 2:]
             out[key] = {'min': float(rows[:, 1].min()), 'max': float(rows[:, 1].max()),
