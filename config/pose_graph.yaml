@@ -58,7 +58,9 @@ pose_graph:
       rotation_rad_per_sqrt_rad: 0.01      # c, rad per sqrt(rad)
     prior_sigmas: [0.001, 0.001, 0.001, 0.0001, 0.0001, 0.0001]
     min_sigma: 0.0001                      # floor on every factor's sigmas (m, rad)
-    relinearize_threshold: 0.1
+    # iSAM2 relinearises a pose whose update turns it more than this, or moves it farther
+    relinearize_rotation_rad: 0.02
+    relinearize_translation_m: 2.0
     # A new session (another drive, a restarted odometry): its first node is tied to the last
     # by a weak link only, until loops between the sessions place it (core/mapping/sessions.py)
     session_gap_s: 30.0                    # no odometry for longer; 0: never

@@ -1,7 +1,8 @@
 """
 Pose-graph speed (opt-in: ``pytest -m benchmark -s``): 5,000 nodes, and thousands of loops.
 
-Then how ``add_loop`` grows as loops accumulate, as in a long soak.
+Then how ``add_loop`` grows as loops accumulate, as in a long soak; and what the node's
+path timer costs (building and serialising ``/pose_graph/path``).
 
 Laps of a 250 m square, 1 m steps, odometry drifting ~0.4 % (yaw bias and noise). Each step
 is what the node does per message: ``add_odometry`` and, where one closes, ``add_loop``
@@ -15,7 +16,9 @@ import numpy as np
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
 from overlapnet_ros.core.mapping.trajectory import ate_rmse
+from overlapnet_ros.ros.messages import path_message, thinned_path_indices
 import pytest
+from rclpy.serialization import serialize_message
 from test_pose_graph import (drifted, DT, ODOMETRY_COV, record, se3, square_route,
                              true_loops)
 
@@ -48,6 +51,8 @@ def test_benchmark_pose_graph_5000_nodes_100_loops(kernel, consistency):
     start = time.perf_counter()
     graph.latest_covariance()
     cov_ms = 1e3 * (time.perf_counter() - start)
+    path_publish_ms(graph, 10)  # the message types' first use loads their C support
+    path_ms = {n: path_publish_ms(graph, n) for n in (2000, len(gt))}
     print(f'\npose graph ({kernel}, {consistency}), {len(gt)} nodes, {len(loop_steps)} loops '
           f'({graph.stats.loops_added} added, {graph.stats.loops_rejected} rejected):')
     print(f'  all steps        mean {step_ms.mean():6.2f} ms, median {np.median(step_ms):.2f}, '
@@ -59,9 +64,23 @@ def test_benchmark_pose_graph_5000_nodes_100_loops(kernel, consistency):
     print(f'  step after loop  mean {after_ms.mean():6.2f} ms, median {np.median(after_ms):.2f}, '
           f'max {after_ms.max():.1f}  (relinearisation + swap to the robust factor)')
     print(f'  all poses {poses_ms:.1f} ms, newest marginal covariance {cov_ms:.2f} ms')
+    for n, (build, serialise) in path_ms.items():
+        print(f'  /pose_graph/path of {n} poses: message {build:.1f} ms, '
+              f'serialised {serialise:.1f} ms')
     print(f'  ATE odometry {ate_rmse(odometry, gt):.2f} m -> {ate_rmse(poses, gt):.3f} m')
     assert graph.stats.loops_added == len(loop_steps)
     assert step_ms.mean() < 10.0
+
+
+def path_publish_ms(graph, max_poses):
+    """Time the node's path timer: thinned poses to a Path message, then its CDR bytes."""
+    start = time.perf_counter()
+    stamps, poses = graph.stamps, graph.poses()
+    keep = thinned_path_indices(len(poses), max_poses)
+    msg = path_message(stamps[keep], poses[keep], 'map')
+    built = time.perf_counter()
+    serialize_message(msg)
+    return 1e3 * (built - start), 1e3 * (time.perf_counter() - built)
 
 
 @pytest.mark.benchmark

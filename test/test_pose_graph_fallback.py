@@ -14,7 +14,7 @@ from overlapnet_ros.core.detection.loop_record import LoopClosure
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.mapping.gtsam_tangent import (adjoint, ros_to_tangent_covariance,
                                                        tangent_to_ros_covariance)
-from overlapnet_ros.core.mapping.guarded_isam import GuardedISAM2, SolverError
+from overlapnet_ros.core.mapping.guarded_isam import GuardedISAM2, isam2_params, SolverError
 from overlapnet_ros.core.mapping.loop_factors import LoopFactor
 from overlapnet_ros.core.mapping.odometry_noise import drift_covariance
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
@@ -205,3 +205,25 @@ def test_a_failed_update_keeps_the_last_estimate_and_the_trajectory_saves(tmp_pa
     write_trajectory(tmp_path / 'all', graph.stamps, graph.poses())
     np.testing.assert_allclose(read_kitti(tmp_path / 'all' / 'trajectory_kitti.txt'), poses,
                                atol=1e-6)
+
+
+@pytest.mark.parametrize('offset, relinearised', [
+    ((0.0, 0.0, 0.0, 1.5, -1.0, 0.5), False),  # a stretch moved as a whole: under 2 m
+    ((0.0, 0.0, 0.05, 0.0, 0.0, 0.0), True),  # turned 0.05 rad: over 0.02
+    ((0.0, 0.0, 0.0, 3.0, 0.0, 0.0), True)])  # moved 3 m: over 2 m
+def test_relinearisation_thresholds_apply_to_rotation_and_translation(offset, relinearised):
+    # The thresholds are keyed by the symbol character: plain integer keys have none ('\0').
+    isam = gtsam.ISAM2(isam2_params(0.02, 2.0))
+    noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.01)
+    step = gtsam.Pose3(gtsam.Rot3.Yaw(0.1), np.array([1.0, 0.0, 0.0]))
+    graph, values, pose = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.Pose3()
+    graph.add(gtsam.PriorFactorPose3(0, pose, noise))
+    values.insert(0, pose)
+    for k in (1, 2):
+        graph.add(gtsam.BetweenFactorPose3(k - 1, k, step, noise))
+        pose = pose.compose(step)
+        values.insert(k, pose.retract(np.array(offset)))  # off the solution by `offset`
+    isam.update(graph, values)  # linearised where inserted; the solve moves them back
+    result = isam.update()
+    assert (result.getVariablesRelinearized() > 0) == relinearised
+    assert isam.calculateEstimatePose3(2).equals(pose, 1e-3)

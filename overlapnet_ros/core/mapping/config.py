@@ -46,9 +46,14 @@ class PoseGraphConfig(BaseModel):
         'loops, a cost per loop that grows without bound)')
     outlier_quantile: float = Field(
         0.999, gt=0, lt=1, description='chi-square (6 dof) quantile for both loop tests')
-    relinearize_threshold: float = Field(
-        0.1, gt=0, description='iSAM2 relinearises a variable whose update exceeds this '
-        "(GTSAM's default; 0.01 made the step after a loop 55 ms at 5,000 nodes, not 24)")
+    relinearize_rotation_rad: float = Field(
+        0.02, gt=0, description='iSAM2 relinearises a pose whose update turns it by more '
+        'than this (rad, any axis)')
+    relinearize_translation_m: float = Field(
+        2.0, gt=0, description='... or moves it by more than this (m). A between factor '
+        'depends on relative poses only, so a loop that shifts a whole stretch of the '
+        "trajectory needs little relinearising; GTSAM's 0.1 for both re-eliminated all 4,900 "
+        'poses after a loop (the worst step after one 85 ms at 5,000 nodes, 10 ms with these)')
     max_pending_loops: int = Field(
         1000, gt=0, description='loops waiting for their odometry; oldest dropped beyond')
     session_gap_s: float = Field(

@@ -11,10 +11,27 @@ RuntimeError goes up as it is.
 """
 
 import gtsam
+import numpy as np
 
 
 class SolverError(RuntimeError):
     """An iSAM2 update could not be solved; the graph and estimate are as before it."""
+
+
+def isam2_params(rotation_rad: float, translation_m: float) -> gtsam.ISAM2Params:
+    """
+    iSAM2 settings: relinearise a Pose3 whose update exceeds either threshold.
+
+    The thresholds apply per tangent component, GTSAM order (rotation, translation); the
+    map's key is the variables' symbol character, none for plain integer keys. Every update
+    checks (``relinearizeSkip`` 1): a loop's swap to its robust factor relies on it.
+    """
+    thresholds = gtsam.ISAM2ThresholdMap()
+    thresholds.insert(('\0', np.array([rotation_rad] * 3 + [translation_m] * 3)))
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(thresholds)
+    params.relinearizeSkip = 1
+    return params
 
 
 class GuardedISAM2:

@@ -32,7 +32,8 @@ from overlapnet_ros.core.mapping.config import PoseGraphConfig, PoseGraphStats
 from overlapnet_ros.core.mapping.consistency import PairwiseConsistency
 from overlapnet_ros.core.mapping.gtsam_tangent import (ros_to_tangent_covariance,
                                                        tangent_to_ros_covariance)
-from overlapnet_ros.core.mapping.guarded_isam import GuardedISAM2, SolverError
+from overlapnet_ros.core.mapping.guarded_isam import (GuardedISAM2, isam2_params,
+                                                      SolverError)
 from overlapnet_ros.core.mapping.loop_factors import LoopFactor
 from overlapnet_ros.core.mapping.loop_upkeep import LoopUpkeep
 from overlapnet_ros.core.mapping.nodes import OdometryNodes
@@ -50,11 +51,8 @@ class PoseGraph(LoopUpkeep):
 
     def __init__(self, config: Optional[PoseGraphConfig] = None):
         self.config = config or PoseGraphConfig()
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.config.relinearize_threshold)
-        # Check every update: a loop's swap to its robust factor relies on it.
-        params.relinearizeSkip = 1
-        self._isam = GuardedISAM2(params)
+        self._isam = GuardedISAM2(isam2_params(self.config.relinearize_rotation_rad,
+                                               self.config.relinearize_translation_m))
         self.chi2_threshold = chi2_threshold(self.config.outlier_quantile)
         self._nodes = OdometryNodes()
         self.sessions = Sessions()
