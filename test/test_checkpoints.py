@@ -8,6 +8,7 @@ most the scans since the last complete checkpoint, and at the end close a loop o
 cached before the crashes.
 """
 
+import json
 import os
 from pathlib import Path
 import random
@@ -16,13 +17,18 @@ import subprocess
 import sys
 import time
 
-from overlapnet_ros.core.detection.checkpoints import CheckpointStore, LATEST
+import numpy as np
+from overlapnet_ros.core.detection import checkpoints
+from overlapnet_ros.core.detection.checkpoints import CheckpointStore, LATEST, SEGMENTS
 from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
+from overlapnet_ros.core.detection.scan_store import ScanStore
 from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
 from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
 from overlapnet_ros.core.network.model import OverlapNet
 from overlapnet_ros.data.kitti import KittiSequence
 import pytest
+import torch
 
 TRIALS = int(os.environ.get('OVERLAPNET_CRASH_TRIALS', '20'))
 # No odometry and no gate: every cached scan is a candidate; every scan is cached.
@@ -33,6 +39,8 @@ SETTINGS = {'threads': 1, 'verify_top': 1, 'checkpoint_every_scans': 1,
 CHILD = """
 import sys
 from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
+from overlapnet_ros.core.detection.scan_store import ScanStore
 from overlapnet_ros.data.kitti import KittiSequence
 import json
 root, kitti_dir, settings = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
@@ -65,7 +73,11 @@ def _detector(root, model, **changes):
 
 
 def _files(folder: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+    return {p.name: p.read_bytes() for p in sorted(folder.rglob('*')) if p.is_file()}
+
+
+def _segments(root: Path) -> list:
+    return sorted(p.name for p in (root / SEGMENTS).iterdir())
 
 
 def test_a_checkpoint_is_one_folder_behind_a_pointer_and_resumes(tmp_path, model, kitti):
@@ -76,7 +88,9 @@ def test_a_checkpoint_is_one_folder_behind_a_pointer_and_resumes(tmp_path, model
     assert store.latest().name == 'checkpoint-000002'  # after scans 2 and 4
     assert (tmp_path / 'state' / LATEST).read_text().strip() == 'checkpoint-000002'
     assert sorted(p.name for p in (tmp_path / 'state').iterdir()) == [
-        LATEST, 'checkpoint-000001', 'checkpoint-000002']
+        LATEST, 'checkpoint-000001', 'checkpoint-000002', SEGMENTS]
+    # each checkpoint wrote the two scans that came since the one before, and lists both
+    assert _segments(tmp_path / 'state') == ['segment-000001.npz', 'segment-000002.npz']
     assert len(_detector(tmp_path / 'state', model).cache) == 4
     detector.save()  # at shutdown: the fifth scan too; the oldest checkpoint goes
     resumed = _detector(tmp_path / 'state', model)
@@ -84,7 +98,9 @@ def test_a_checkpoint_is_one_folder_behind_a_pointer_and_resumes(tmp_path, model
         f"restored 5 cached scans from {tmp_path / 'state' / 'checkpoint-000003'}")
     assert resumed.cache.session == 1 and set(resumed.scans.indices()) == set(range(5))
     assert sorted(p.name for p in (tmp_path / 'state').iterdir()) == [
-        LATEST, 'checkpoint-000002', 'checkpoint-000003']
+        LATEST, 'checkpoint-000002', 'checkpoint-000003', SEGMENTS]
+    assert _segments(tmp_path / 'state') == [
+        'segment-000001.npz', 'segment-000002.npz', 'segment-000003.npz']
 
 
 def test_a_legacy_folder_is_read(tmp_path, model, kitti):
@@ -96,7 +112,7 @@ def test_a_legacy_folder_is_read(tmp_path, model, kitti):
     assert len(_detector(tmp_path / 'old', model).cache) == 3
 
 
-@pytest.mark.parametrize('damage', ['truncated features', 'missing scans', 'other model'])
+@pytest.mark.parametrize('damage', ['truncated segment', 'missing segment', 'other model'])
 def test_an_unusable_checkpoint_is_refused_kept_and_a_fresh_one_starts_beside(
         tmp_path, model, kitti, damage):
     root = tmp_path / 'state'
@@ -104,14 +120,14 @@ def test_an_unusable_checkpoint_is_refused_kept_and_a_fresh_one_starts_beside(
     for k in range(3):
         detector.process(kitti[k], float(k))
     folder = CheckpointStore(root).latest()
-    if damage == 'truncated features':
-        data = (folder / 'features.pt').read_bytes()
-        (folder / 'features.pt').write_bytes(data[:len(data) // 2])
-    elif damage == 'missing scans':
-        (folder / 'scans.npz').unlink()
+    segment = root / SEGMENTS / _segments(root)[-1]
+    if damage == 'truncated segment':
+        segment.write_bytes(segment.read_bytes()[:segment.stat().st_size // 2])
+    elif damage == 'missing segment':
+        segment.unlink()
     else:
         model = OverlapNet(model.config).eval()  # random weights, same shapes
-    before = _files(folder)
+    before = _files(root)
     fresh = _detector(root, model)
     assert fresh.restored is None and len(fresh.cache) == 0
     message = fresh.persistence_message
@@ -122,7 +138,7 @@ def test_an_unusable_checkpoint_is_refused_kept_and_a_fresh_one_starts_beside(
         'state-fresh-')
     for k in range(3, 5):
         fresh.process(kitti[k], float(k))
-    assert _files(folder) == before  # never overwritten
+    assert _files(root) == before  # never overwritten
     assert len(CheckpointStore(fresh.store.root).read(
         fresh.config.cache, fresh.fingerprint, fresh.cache.feature_shape).cache) == 2
 
@@ -170,3 +186,94 @@ def test_kill_9_at_random_instants_loses_at_most_the_scans_since_the_last_checkp
     frame = result.match_index % len(kitti)
     shift, angle = pose_error(result.loop.pose, relative_pose(kitti.poses[frame], kitti.poses[0]))
     assert shift < 0.3 and angle < 2.0, (frame, shift, angle)
+
+
+def _cache_with(indices, max_entries=None, storage='uint8'):
+    """Build a small synthetic cache (and its clouds) holding the given scan indices."""
+    cache = FeatureCache((4, 6), FeatureCacheConfig(
+        keyframe_distance_m=0.0, keyframe_angle_deg=0.0, max_entries=max_entries,
+        feature_storage=storage), descriptor_dim=3)
+    scans = ScanStore()
+    for i in indices:
+        _append(cache, scans, i)
+    return cache, scans
+
+
+def _append(cache, scans, i):
+    rng = np.random.default_rng(i)
+    cache.append(float(i), torch.from_numpy(rng.normal(size=(4, 6)).astype(np.float32)),
+                 np.eye(4), np.eye(6), scan_index=i, descriptor=np.ones(3, np.float32))
+    scans[i] = rng.normal(size=(10 + i, 3)).astype(np.float16)
+    scans.retain(cache.scan_indices)
+
+
+def _segment_indices(root: Path) -> dict:
+    return {name: np.load(root / SEGMENTS / name)['scan_indices'].tolist()
+            for name in _segments(root)}
+
+
+def test_each_checkpoint_writes_only_the_entries_since_the_last_one(tmp_path):
+    root, config = tmp_path / 'state', FeatureCacheConfig(feature_storage='uint8')
+    cache, scans = _cache_with(range(3), max_entries=5)
+    store = CheckpointStore(root)
+    store.write(cache, scans, 'net')
+    for i in range(3, 7):  # the cache keeps 5: scans 0 and 1 leave it
+        _append(cache, scans, i)
+    store.write(cache, scans, 'net')
+    assert _segment_indices(root) == {'segment-000001.npz': [0, 1, 2],
+                                      'segment-000002.npz': [3, 4, 5, 6]}
+    for i in range(7, 10):  # now all of segment 1 has left the cache ...
+        _append(cache, scans, i)
+    store.write(cache, scans, 'net')
+    assert list(_segment_indices(root)) == [  # ... but checkpoint 2, still kept, lists it
+        'segment-000001.npz', 'segment-000002.npz', 'segment-000003.npz']
+    _append(cache, scans, 10)
+    store.write(cache, scans, 'net')
+    assert _segment_indices(root) == {'segment-000002.npz': [3, 4, 5, 6],
+                                      'segment-000003.npz': [7, 8, 9],
+                                      'segment-000004.npz': [10]}
+    restored = CheckpointStore(root).read(config, 'net', (4, 6))
+    assert restored.cache.scan_indices.tolist() == [6, 7, 8, 9, 10]
+    assert torch.equal(restored.cache.view(), cache.view())
+    for i in range(6, 11):
+        np.testing.assert_array_equal(restored.scans[i], scans[i])
+    assert restored.cache.session == cache.session + 1
+
+
+def test_a_restored_cache_lists_its_segments_on_and_past_the_limit_they_merge(
+        tmp_path, monkeypatch):
+    root = tmp_path / 'state'
+    config = FeatureCacheConfig(keyframe_distance_m=0.0, keyframe_angle_deg=0.0)
+    cache, scans = _cache_with(range(2))
+    CheckpointStore(root).write(cache, scans, 'net')
+    store = CheckpointStore(root)
+    restored = store.read(config, 'net', (4, 6))
+    _append(restored.cache, restored.scans, 2)
+    store.write(restored.cache, restored.scans, 'net')  # the new scan only
+    assert _segment_indices(root) == {'segment-000001.npz': [0, 1], 'segment-000002.npz': [2]}
+    monkeypatch.setattr(checkpoints, 'MAX_SEGMENTS', 2)
+    _append(restored.cache, restored.scans, 3)
+    store.write(restored.cache, restored.scans, 'net')
+    assert _listed(root) == ['segment-000003.npz']
+    assert _segment_indices(root)['segment-000003.npz'] == [0, 1, 2, 3]
+    # another storage on restore: the entries are re-encoded, so all of them are written
+    float16 = store.read(config.model_copy(update={'feature_storage': 'float16'}), 'net',
+                         (4, 6))
+    store.write(float16.cache, float16.scans, 'net')
+    assert _listed(root) == ['segment-000004.npz']
+    assert _segment_indices(root)['segment-000004.npz'] == [0, 1, 2, 3]
+    again = CheckpointStore(root).read(float16.cache.config, 'net', (4, 6))
+    assert torch.equal(again.cache.view(), float16.cache.view())
+
+
+def _listed(root: Path) -> list:
+    """Return the segments the newest checkpoint lists."""
+    manifest = json.loads((CheckpointStore(root).latest() / checkpoints.MANIFEST).read_text())
+    return [name for name, _, _ in manifest['segments']]
+
+
+def test_an_empty_cache_checkpoints_and_restores(tmp_path):
+    cache, scans = _cache_with([])
+    CheckpointStore(tmp_path).write(cache, scans, 'net')
+    restored = CheckpointStore(tmp_path).read(FeatureCacheConfig(), 'net', (4, 6))
+    assert len(restored.cache) == 0 and restored.cache.descriptor_dim == 3

@@ -8,6 +8,7 @@ checked against the ground truth (overlap, pose). It stops the node with signals
 restarts it on a saved cache.
 """
 
+import json
 import os
 from pathlib import Path
 import signal
@@ -18,8 +19,8 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.detection.checkpoints import CheckpointStore
-from overlapnet_ros.core.detection.feature_cache import FeatureCache
+from overlapnet_ros.core.detection.checkpoints import CheckpointStore, MANIFEST
+from overlapnet_ros.core.detection.feature_cache import FeatureCacheConfig
 from overlapnet_ros.core.detection.loop_record import LABEL, LoopClosure
 from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
 from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
@@ -426,7 +427,7 @@ def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, kitti_sc
     assert code == 0, log
     folder = CheckpointStore(cache_dir).latest()
     assert f'checkpointed 3 cached scans to {folder}' in log
-    cache = FeatureCache.load(folder)
+    cache = checkpointed_cache(cache_dir)
     np.testing.assert_allclose(cache.stamps, first_stamps)
     used = yaml.safe_load((folder / 'detector_config.yaml').read_text())
     assert used['detector']['persistence_dir'] == str(cache_dir)
@@ -456,7 +457,15 @@ def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, kitti_sc
             process.kill()
     assert code == 0, log
     assert f'restored 3 cached scans from {folder}' in log
-    assert len(FeatureCache.load(CheckpointStore(cache_dir).latest())) == 4
+    assert len(checkpointed_cache(cache_dir)) == 4
+
+
+def checkpointed_cache(root: Path):
+    """Read the feature cache of the newest checkpoint under root, by the model it names."""
+    store = CheckpointStore(root)
+    manifest = json.loads((store.latest() / MANIFEST).read_text())
+    return store.read(FeatureCacheConfig(), manifest['fingerprint'],
+                      tuple(manifest['feature_shape'])).cache
 
 
 def sim_odometry(seq, index, step_sigmas):

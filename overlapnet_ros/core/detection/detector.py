@@ -294,7 +294,6 @@ class LoopDetector:
         store = CheckpointStore(directory) if directory is not None else self.store
         if store is None:
             return None
-        with self._lock:
-            folder = store.write(self.cache, self.scans, self.fingerprint)
+        folder = store.write(self.cache, self.scans, self.fingerprint, self._lock)
         self._checkpointed = (self.counters['scans'], time.monotonic())
         return folder

@@ -1,6 +1,9 @@
 """
 Saving and loading a ``FeatureCache``: features.pt (the stored row tensors) and meta.npz.
 
+Also its rows as plain arrays (``export_rows``) and a cache built back from them
+(``assemble``), for the checkpoints' segments (checkpoints.py).
+
 Each file is written beside its final name and renamed into place; a checkpoint
 (checkpoints.py) makes the pair atomic as a whole. Version 2 files may carry the global
 descriptors (absent: a cache without them); version 1 (one float16 tensor) still loads.
@@ -18,6 +21,10 @@ import torch
 # 2: named row tensors (feature_codec), extra bytes, descriptors; 1: one fp16 tensor
 CACHE_VERSION = 2
 FEATURES_FILE, META_FILE = 'features.pt', 'meta.npz'
+# the per-entry arrays, by their name in the files: the cache's attribute
+ROW_META = {'stamps': '_stamps', 'poses': '_poses', 'covariances': '_covs',
+            'scan_indices': '_scan_indices', 'sessions': '_sessions',
+            'extra_bytes': '_extra_bytes', 'descriptors': '_descriptors'}
 
 
 def save_cache(cache, directory) -> Path:
@@ -62,26 +69,55 @@ def load_cache(cls, directory, config=None):
     storage = str(meta['feature_storage']) if version > 1 else 'float16'
     if version == 1 and isinstance(saved, torch.Tensor):
         saved = {'codes': saved}
-    codec = FeatureCodec(storage, shape)
-    if not codec.matches(saved, n):
+    if not FeatureCodec(storage, shape).matches(saved, n):
         raise ValueError(f'{directory}: features do not match meta.npz ({n} x {shape})')
     if config is None:  # a version 1 config gets today's defaults for what it lacks
         config = cls.config_class.model_validate_json(str(meta['config']))
     descriptors = meta['descriptors'] if 'descriptors' in meta else np.zeros((n, 0))
+    arrays = {key: meta[key] for key in ROW_META if key in meta}
+    arrays['descriptors'] = descriptors
+    return assemble(cls, shape, storage, saved, arrays, config, json.loads(str(meta['stats'])),
+                    int(meta['session']))
+
+
+def export_rows(cache, first: int = 0) -> dict:
+    """
+    Copy the live entries from ``first`` on: 'row_' + each stored tensor, and ROW_META.
+
+    Rows never change once appended, so a checkpoint writes each one once (checkpoints.py).
+    """
+    lo, hi = cache._start + first, cache._end
+    out = {f'row_{name}': tensor[lo:hi].numpy().copy() for name, tensor in cache._rows.items()}
+    out.update({key: getattr(cache, name)[lo:hi].copy() for key, name in ROW_META.items()})
+    return out
+
+
+def assemble(cls, shape, storage: str, saved: dict, arrays: dict, config, stats: dict,
+             session: int):
+    """
+    Build a cache from stored tensors (in ``storage``) and ROW_META arrays; next session.
+
+    config: the cache's settings; a smaller bound than the saved one trims the oldest entries,
+    another ``feature_storage`` re-encodes. Raises ValueError when the tensors and arrays do
+    not agree.
+    """
+    n = len(arrays['stamps'])
+    codec = FeatureCodec(storage, shape)
+    if not codec.matches(saved, n):
+        raise ValueError(f'features do not match the row metadata ({n} x {shape})')
+    descriptors = arrays['descriptors']
     cache = cls(shape, config.model_copy(
         update={'initial_capacity': max(config.initial_capacity, n)}), descriptors.shape[1])
     cache._descriptors[:n] = descriptors
     for name, tensor in codec.transcode(saved, cache.codec).items():
         cache._rows[name][:n].copy_(tensor)
-    for name, key in (('_stamps', 'stamps'), ('_poses', 'poses'), ('_covs', 'covariances'),
-                      ('_scan_indices', 'scan_indices'), ('_sessions', 'sessions')):
-        getattr(cache, name)[:n] = meta[key]
-    if version > 1:
-        cache._extra_bytes[:n] = meta['extra_bytes']
+    for key, name in ROW_META.items():
+        if key in arrays and key != 'descriptors':
+            getattr(cache, name)[:n] = arrays[key]
     cache._end = n
     cache._extra_total = int(cache._extra_bytes[:n].sum())
-    cache.stats = cls.stats_class(**json.loads(str(meta['stats'])))
-    cache.session = int(meta['session']) + 1
+    cache.stats = cls.stats_class(**stats)
+    cache.session = session + 1
     # Poses of the old session are in another odometry frame: no keyframe test against them.
     cache._last_kept_pose = None
     cache._drop_oldest_while(0, 0)  # a smaller bound than the saved one
