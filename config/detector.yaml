@@ -27,7 +27,7 @@ detector:
     min_points: 100                      # clouds with fewer valid points are skipped
     max_points: 2000000                  # clouds claiming more are skipped before decoding
     diagnostics_period_s: 1.0
-    heap_trim_period_s: 10.0             # give free heap pages back (malloc_trim); 0: never
+    heap_trim_period_s: 10.0             # free heap pages back (malloc_trim), odometry thread; 0: never
     label_encoding: semantic_kitti       # all_cues model: the label field holds SemanticKITTI
                                          # ids (lower 16 bits) | class (indices 0-19)
     # Model and compute

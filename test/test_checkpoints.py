@@ -277,3 +277,24 @@ def test_an_empty_cache_checkpoints_and_restores(tmp_path):
     CheckpointStore(tmp_path).write(cache, scans, 'net')
     restored = CheckpointStore(tmp_path).read(FeatureCacheConfig(), 'net', (4, 6))
     assert len(restored.cache) == 0 and restored.cache.descriptor_dim == 3
+
+
+def test_a_failed_checkpoint_is_counted_and_the_search_goes_on(
+        tmp_path, model, kitti, monkeypatch):
+    detector = _detector(tmp_path / 'state', model, checkpoint_every_scans=2)
+    for k in range(2):
+        detector.process(kitti[k], float(k))
+    assert detector.counters['checkpoints'] == 1
+    commit = detector.store._commit
+
+    def full_disk(snapshot):
+        raise OSError(28, 'No space left on device')
+
+    monkeypatch.setattr(detector.store, '_commit', full_disk)
+    results = [detector.process(kitti[k], float(k)) for k in range(2, 4)]
+    assert detector.counters['checkpoint_errors'] == 1 and len(detector.cache) == 4
+    assert all('checkpoint' not in r.timings_ms for r in results)
+    monkeypatch.setattr(detector.store, '_commit', commit)  # the disk has room again
+    results = [detector.process(kitti[k], float(k)) for k in range(4, 6)]
+    assert results[-1].timings_ms['checkpoint'] > 0 and detector.counters['checkpoints'] == 2
+    assert len(_detector(tmp_path / 'state', model).cache) == 6  # nothing lost

@@ -75,3 +75,16 @@ def test_a_worker_process_trims_between_requests():
     finally:
         never.close()
         often.close()
+
+
+def test_the_trimmer_trims_at_most_once_a_period(monkeypatch):
+    clock, trims = [100.0], []
+    monkeypatch.setattr(heap.time, 'monotonic', lambda: clock[0])
+    monkeypatch.setattr(heap, 'trim', lambda: trims.append(clock[0]))
+    every_10s, never, always = heap.Trimmer(10.0), heap.Trimmer(math.inf), heap.Trimmer(0.0)
+    for t in np.arange(100.0, 131.0, 0.5):  # 30 s of calls, two a second
+        clock[0] = t
+        every_10s.maybe()
+        never.maybe()
+    assert trims == [110.0, 120.0, 130.0]
+    assert always.maybe() and always.maybe() and len(trims) == 5

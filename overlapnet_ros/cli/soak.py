@@ -51,7 +51,13 @@ def run(args) -> int:
     params = {'weights': str(weights), 'cloud_reliability': 'reliable', 'threads': 1,
               'exclude_recent': 100, 'max_candidates': 10, 'verify_top': 1,
               'cache.max_entries': args.max_entries, 'diagnostics_period_s': 1.0}
+    state = out / 'state'
+    if args.persistence:
+        params['persistence_dir'] = str(state)
     summary = soak(bag, out, args.minutes, args.rate, args.every, params)
+    if args.persistence:  # what the checkpoints hold on disk at the end
+        summary['persistence_mb'] = round(sum(
+            p.stat().st_size for p in state.rglob('*') if p.is_file()) / 1e6, 1)
     print(json.dumps({k: v for k, v in summary.items() if k != 'final'}, indent=1))
     return 0 if all(code == 0 for code in summary['exit_codes'].values()) else 1
 
@@ -69,6 +75,9 @@ def register(subparsers):
     parser.add_argument('--every', type=float, default=10.0, help='seconds between samples')
     parser.add_argument('--max-entries', type=int, default=2000,
                         help="the detector's cache.max_entries (its memory bound)")
+    parser.add_argument('--persistence', action='store_true',
+                        help="checkpoint the detector's cache into OUT/state as it runs "
+                             '(persistence_dir, with its default periods)')
     parser.add_argument('--weights', help='checkpoint or shipped model name, e.g. all_cues '
                                           '(default: the shipped geometric model)')
     parser.add_argument('--out', default='out/soak', help='output folder (replaced)')

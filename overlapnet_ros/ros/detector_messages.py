@@ -249,7 +249,9 @@ def node_values(node, refused) -> dict:
               d.counters['no_odometry'], 'candidates_gated': d.counters['gated'],
               'heads_evaluated': d.counters['evaluated'], 'icp_accepted': stats.accepted,
               'icp_rejected': stats.verified - stats.accepted,
-              'loops_published': node.counts['loops_published']}
+              'loops_published': node.counts['loops_published'],
+              'checkpoints': d.counters['checkpoints'],
+              'checkpoint_errors': d.counters['checkpoint_errors']}
     # memory by process: the node, and its KISS-ICP and verification children if any
     values['rss_mb'] = resident_mb()
     values['heap_in_use_mb'] = heap.in_use_mb()  # of it, the C heap really in use

@@ -21,7 +21,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.detection import heap
 from overlapnet_ros.core.detection.detector import LoopDetector
 from overlapnet_ros.core.detection.scans import EmbeddedScan, TrackedScan
 # The node's search thread; test_benchmark_detector imports it from here by this name.
@@ -80,7 +79,7 @@ class DetectorNode(Node):
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
                         ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify',
-                         'loop')}
+                         'loop', 'checkpoint')}
         self.frame_id, self.cloud_frame = s.frame_id, None
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.loop_pub = self.create_publisher(Float64MultiArray, s.loop_topic, reliable)
@@ -106,8 +105,6 @@ class DetectorNode(Node):
         self.create_subscription(PointCloud2, s.cloud_topic, self._on_cloud,
                                  cloud_qos(s.cloud_reliability, s.cloud_depth))
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics)
-        if s.heap_trim_period_s:
-            self.create_timer(s.heap_trim_period_s, heap.trim)
         c = config.selector
         self.get_logger().info(
             f'detector: {s.cloud_topic} -> {s.loop_topic}; odometry {source}, gate {c.gate} '
@@ -216,6 +213,8 @@ class DetectorNode(Node):
         self.latency['search'].add(1e3 * (time.perf_counter() - start))
         for stage in ('heads', 'verify'):
             self.latency[stage].add(result.timings_ms.get(stage, 0.0))
+        if 'checkpoint' in result.timings_ms:  # in the search's time too
+            self.latency['checkpoint'].add(result.timings_ms['checkpoint'])
         estimate = result.odometry
         loop = result.loop
         if loop is None:

@@ -103,9 +103,6 @@ class NodeConfig(BaseModel):
     max_points: int = Field(2_000_000, ge=1, description='clouds claiming more points '
                             '(width x height) are skipped before decoding')
     diagnostics_period_s: float = Field(1.0, gt=0, description='seconds between diagnostics')
-    heap_trim_period_s: float = Field(
-        10.0, ge=0, description="seconds between giving the C heap's free pages back to the "
-        'system (malloc_trim; glibc): freed temporaries otherwise stay resident; 0: never')
 
 
 PARAMETERS = ParameterSchema((NodeConfig, DetectorConfig), aliases=ALIASES,

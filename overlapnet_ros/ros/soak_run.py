@@ -98,7 +98,7 @@ def _sample(bag, out, minutes, rate, every_s, detector_params, report, env, coll
 
 MEMORY_KEYS = ('rss_mb_detector', 'rss_mb', 'rss_mb_odometry_process',
                'rss_mb_verification_process', 'heap_in_use_mb', 'rss_mb_pose_graph')
-LATENCY_KEYS = ('intake_ms_p95', 'search_ms_p95', 'graph_last_update_ms')
+LATENCY_KEYS = ('intake_ms_p95', 'search_ms_p95', 'graph_last_update_ms', 'checkpoint_ms_max')
 
 
 def summarise(samples: list, bound: int | None = None) -> dict:
@@ -112,7 +112,7 @@ def summarise(samples: list, bound: int | None = None) -> dict:
     third = max(len(samples) // 3, 1)
     out = {}
     for key in MEMORY_KEYS + LATENCY_KEYS:
-        values = [s[key] for s in samples if key in s]
+        values = [s[key] for s in samples if np.isfinite(s.get(key, np.nan))]
         if values:
             out[key] = {'first_third_median': float(np.median(values[:third])),
                         'last_third_median': float(np.median(values[-third:])),
@@ -137,8 +137,8 @@ def _past_bound(past: list) -> dict:
                         'slope_mb_per_min': round(float(np.polyfit(*rows.T, 1)[0]), 2),
                         'second_half_slope_mb_per_min':
                             round(float(np.polyfit(*half.T, 1)[0]), 2)}
-    for key in LATENCY_KEYS:
-        values = [s[key] for s in past if key in s]
+    for key in LATENCY_KEYS:  # checkpoint_ms_max: NaN until the first checkpoint
+        values = [s[key] for s in past if np.isfinite(s.get(key, np.nan))]
         if len(values) >= 4:
             out[key] = {'first_quarter_median': float(np.median(values[:quarter])),
                         'last_quarter_median': float(np.median(values[-quarter:]))}

@@ -43,7 +43,6 @@ from pydantic import BaseModel, ConfigDict, Field
 import torch
 
 LOG = logging.getLogger(__name__)
-TRIM_EVERY = 100  # tracked scans between heap trims (heap.trim; the node trims on a timer too)
 
 
 class DetectorConfig(BaseModel):
@@ -68,6 +67,10 @@ class DetectorConfig(BaseModel):
     max_stamp_jump_s: float = Field(
         600.0, gt=0, description='a scan stamped further after the last accepted one is '
         'refused until 3 in a row agree on the new time line (clock glitch vs restart)')
+    heap_trim_period_s: float = Field(
+        10.0, ge=0, description="seconds between giving the C heap's free pages back to the "
+        'system (malloc_trim; glibc), from the odometry thread: freed temporaries otherwise '
+        'stay resident; 0: never')
     projection: ProjectionConfig = ProjectionConfig()
     odometry: OdometryConfig = OdometryConfig()
     cache: FeatureCacheConfig = FeatureCacheConfig()
@@ -104,8 +107,9 @@ class LoopDetector:
         self._restore(shape, model_fingerprint(model))
         self.n_offered = int(self.cache.scan_indices.max()) + 1 if len(self.cache) else 0
         self.stamps = StampGuard(c.max_stamp_jump_s)
+        self._trimmer = heap.Trimmer(c.heap_trim_period_s or float('inf'))
         self.counters = {'tracked': 0, 'scans': 0, 'no_odometry': 0, 'odometry_rejected': 0,
-                         'odometry_resets': 0,
+                         'odometry_resets': 0, 'checkpoints': 0, 'checkpoint_errors': 0,
                          'gated': 0, 'evaluated': 0, 'loops': 0, 'rejected': 0}
         self._lock = threading.Lock()  # the cache and stored clouds: tracker vs search
 
@@ -159,10 +163,9 @@ class LoopDetector:
         with self._lock:
             self._remember(scan, pose, cov)
         self.counters['tracked'] += 1
-        if self.counters['tracked'] % TRIM_EVERY == 0:
-            # per-scan clouds and tensors of varying size leave freed heap pages behind:
-            # after 700 scans of a drive, RSS 637 MB without, 476-509 MB with (README)
-            heap.trim()
+        # per-scan clouds and tensors of varying size leave freed heap pages behind:
+        # after 700 scans of a drive, RSS 637 MB without, 476-509 MB with (README)
+        self._trimmer.maybe()
         return TrackedScan(scan, estimate, pose, cov, odometry_ms)
 
     def search(self, scan: EmbeddedScan | TrackedScan) -> SearchResult:
@@ -208,7 +211,9 @@ class LoopDetector:
         result.verifications = found.verifications
         result.timings_ms['verify'] = 1e3 * (time.perf_counter() - tick)
         self._count(result)
-        self._maybe_checkpoint()
+        checkpoint_ms = self._maybe_checkpoint()
+        if checkpoint_ms is not None:
+            result.timings_ms['checkpoint'] = checkpoint_ms
         return result
 
     def _cloud(self, scan_index: int) -> np.ndarray:
@@ -277,17 +282,28 @@ class LoopDetector:
                                         f'{self.restored.folder}')
             LOG.info(self.persistence_message)
 
-    def _maybe_checkpoint(self):
+    def _maybe_checkpoint(self) -> float | None:
+        """Checkpoint when one is due; returns its time (ms), None when none was written."""
         c = self.config
         if self.store is None:
-            return
+            return None
         done, when = self._checkpointed
         new = self.counters['scans'] - done
         due = ((c.checkpoint_every_scans and new >= c.checkpoint_every_scans)
                or (c.checkpoint_every_s and new and
                    time.monotonic() - when >= c.checkpoint_every_s))
-        if due:
+        if not due:
+            return None
+        start = time.perf_counter()
+        try:
             self.save()
+        except OSError as error:  # a full or read-only disk: keep searching, retry a period on
+            self._checkpointed = (self.counters['scans'], time.monotonic())
+            self.counters['checkpoint_errors'] += 1
+            LOG.error(f'checkpoint #{self.counters["checkpoint_errors"]} into '
+                      f'{self.store.root} failed ({error}); the last complete one stays')
+            return None
+        return 1e3 * (time.perf_counter() - start)
 
     def save(self, directory=None) -> Path | None:
         """Checkpoint the cache and stored scans atomically (into directory or the store)."""
@@ -296,4 +312,5 @@ class LoopDetector:
             return None
         folder = store.write(self.cache, self.scans, self.fingerprint, self._lock)
         self._checkpointed = (self.counters['scans'], time.monotonic())
+        self.counters['checkpoints'] += 1
         return folder

@@ -4,14 +4,15 @@ The C heap of a long-running process: what malloc holds in use; its free pages g
 glibc keeps freed memory in its arenas (one per thread that allocates) for reuse; with
 temporaries of many sizes, allocated by several threads, the free holes add up and the
 resident memory creeps up although nothing leaks. ``trim`` (``malloc_trim(0)``) returns the
-free pages of every arena to the system; ``in_use_mb`` (``mallinfo2``) says how much the
-process really holds, so that a leak can be told from retained free memory. Elsewhere than
-glibc both are no-ops (False, NaN).
+free pages of every arena to the system (``Trimmer``: at most once a period); ``in_use_mb``
+(``mallinfo2``) says how much the process really holds, so that a leak can be told from
+retained free memory. Elsewhere than glibc both are no-ops (False, NaN).
 """
 
 import ctypes
 import ctypes.util
 import sys
+import time
 
 
 class _Mallinfo2(ctypes.Structure):
@@ -39,6 +40,23 @@ _LIBC = _glibc()
 def trim() -> bool:
     """Give the free pages of all malloc arenas back to the system; whether any were."""
     return bool(_LIBC.malloc_trim(0)) if _LIBC is not None else False
+
+
+class Trimmer:
+    """``trim`` at most once every ``period_s`` seconds (0: at every call, inf: never)."""
+
+    def __init__(self, period_s: float):
+        self.period_s = float(period_s)
+        self._last = time.monotonic()
+
+    def maybe(self) -> bool:
+        """Trim when the period has passed since the last trim; whether it did."""
+        now = time.monotonic()
+        if now - self._last < self.period_s:
+            return False
+        self._last = now
+        trim()
+        return True
 
 
 def in_use_mb() -> float:

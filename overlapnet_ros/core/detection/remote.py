@@ -14,7 +14,6 @@ voxel map and the verification's temporaries otherwise keep the memory they once
 import importlib
 import multiprocessing
 import os
-import time
 
 from overlapnet_ros.core.detection import heap
 
@@ -33,11 +32,10 @@ def _serve(connection, factory: str, args: tuple, niceness: int = 0,
     except Exception as error:  # a bad configuration: say so to the parent
         connection.send(('error', f'{type(error).__name__}: {error}'))
         return
-    trimmed = time.monotonic()
+    trimmer = heap.Trimmer(trim_period_s)
     while True:
-        if time.monotonic() - trimmed >= trim_period_s and not connection.poll():
-            heap.trim()  # while no request waits
-            trimmed = time.monotonic()
+        if not connection.poll():  # while no request waits
+            trimmer.maybe()
         try:
             request = connection.recv()
         except EOFError:  # the parent went away
