@@ -259,7 +259,10 @@ class DetectorNode(Node):
         if self.counts['unpublished_at_shutdown']:  # the signal ended ROS before the drain
             summary += (f" ({self.counts['unpublished_at_shutdown']} tracked after ROS shut "
                         'down: cached, their odometry not published)')
-        folder = self.detector.save()
+        try:
+            folder = self.detector.save()
+        except OSError as error:  # a full disk: the last complete checkpoint stays
+            return summary + f'; the checkpoint at shutdown failed ({error})'
         if folder is not None:
             config = self.detector.config.model_dump(mode='json')
             (folder / 'detector_config.yaml').write_text(yaml.safe_dump(

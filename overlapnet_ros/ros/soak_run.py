@@ -24,7 +24,8 @@ DETECTOR_KEYS = ('scans_received', 'scans_tracked', 'scans_searched', 'scans_dro
                  'scans_dropped_odometry', 'odometry_queue_length', 'cache_entries',
                  'loops_published', 'scans_stale_stamp', 'scans_odometry_rejected',
                  'intake_ms_p95', 'search_ms_p95', 'odometry_ms_p95', 'rss_mb',
-                 'rss_mb_odometry_process', 'rss_mb_verification_process', 'heap_in_use_mb')
+                 'rss_mb_odometry_process', 'rss_mb_verification_process', 'heap_in_use_mb',
+                 'checkpoints', 'checkpoint_errors', 'checkpoint_ms_p50', 'checkpoint_ms_max')
 GRAPH_KEYS = ('odometry_nodes', 'loops_received', 'loops_added', 'loops_rejected',
               'last_update_ms')
 
