@@ -113,7 +113,7 @@ def summarise(samples: list, bound: int | None = None) -> dict:
     third = max(len(samples) // 3, 1)
     out = {}
     for key in MEMORY_KEYS + LATENCY_KEYS:
-        values = [s[key] for s in samples if np.isfinite(s.get(key, np.nan))]
+        values = _finite(samples, key)
         if values:
             out[key] = {'first_third_median': float(np.median(values[:third])),
                         'last_third_median': float(np.median(values[-third:])),
@@ -127,19 +127,23 @@ def summarise(samples: list, bound: int | None = None) -> dict:
     return out
 
 
+def _finite(samples: list, key: str) -> list:
+    """Return the samples' finite values of key (NaN: heap_in_use_mb off glibc, a time)."""
+    return [s[key] for s in samples if np.isfinite(s.get(key, np.nan))]
+
+
 def _past_bound(past: list) -> dict:
     out, quarter = {}, len(past) // 4
     for key in MEMORY_KEYS:
-        rows = np.array([(s['t_s'] / 60.0, s[key]) for s in past
-                         if np.isfinite(s.get(key, np.nan))])  # heap_in_use_mb: NaN off glibc
+        rows = np.array([(s['t_s'] / 60.0, s[key]) for s in past if _finite([s], key)])
         if len(rows) >= 4:
             half = rows[len(rows) // 2:]
             out[key] = {'min': float(rows[:, 1].min()), 'max': float(rows[:, 1].max()),
                         'slope_mb_per_min': round(float(np.polyfit(*rows.T, 1)[0]), 2),
                         'second_half_slope_mb_per_min':
                             round(float(np.polyfit(*half.T, 1)[0]), 2)}
-    for key in LATENCY_KEYS:  # checkpoint_ms_max: NaN until the first checkpoint
-        values = [s[key] for s in past if np.isfinite(s.get(key, np.nan))]
+    for key in LATENCY_KEYS:
+        values = _finite(past, key)
         if len(values) >= 4:
             out[key] = {'first_quarter_median': float(np.median(values[:quarter])),
                         'last_quarter_median': float(np.median(values[-quarter:]))}

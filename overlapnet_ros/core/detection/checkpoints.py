@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
-from overlapnet_ros.core.detection.feature_cache_files import assemble, export_rows, ROW_META
+from overlapnet_ros.core.detection.feature_cache_files import assemble, export_rows
 from overlapnet_ros.core.detection.scan_store import ScanStore
 import torch
 
@@ -259,8 +259,7 @@ class CheckpointStore:
             raise CheckpointError(f"{folder}: its segments hold {len(arrays['stamps'])} of "
                                   f"its {manifest['entries']} entries")
         saved = {k[4:]: torch.from_numpy(v) for k, v in arrays.items() if k.startswith('row_')}
-        cache = assemble(FeatureCache, shape, storage, saved,
-                         {k: v for k, v in arrays.items() if k in ROW_META}, config,
+        cache = assemble(FeatureCache, shape, storage, saved, arrays, config,
                          manifest['stats'], manifest['session'])
         return cache, ScanStore({i: clouds[i] if prepare is None else prepare(clouds[i])
                                  for i in map(int, cache.scan_indices) if i in clouds})

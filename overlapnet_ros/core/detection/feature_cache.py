@@ -18,8 +18,11 @@ from overlapnet_ros.core.geometry.poses import rotation_angle_deg
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 
-_META = ('_stamps', '_poses', '_covs', '_scan_indices', '_sessions', '_extra_bytes',
-         '_descriptors')
+# The per-entry arrays: their name in the files (feature_cache_files.py) -> the attribute.
+ROW_ARRAYS = {'stamps': '_stamps', 'poses': '_poses', 'covariances': '_covs',
+              'scan_indices': '_scan_indices', 'sessions': '_sessions',
+              'extra_bytes': '_extra_bytes', 'descriptors': '_descriptors'}
+_META = tuple(ROW_ARRAYS.values())
 
 
 class FeatureCacheConfig(BaseModel):
@@ -63,7 +66,8 @@ class FeatureCache:
     (``stamps`` etc.) and of ``view()`` is entry r.
     """
 
-    config_class, stats_class = FeatureCacheConfig, FeatureCacheStats  # for load_cache
+    # for feature_cache_files (no import back from there)
+    config_class, stats_class, row_arrays = FeatureCacheConfig, FeatureCacheStats, ROW_ARRAYS
 
     def __init__(self, feature_shape, config: FeatureCacheConfig | None = None,
                  descriptor_dim: int = 0):

@@ -21,27 +21,20 @@ import torch
 # 2: named row tensors (feature_codec), extra bytes, descriptors; 1: one fp16 tensor
 CACHE_VERSION = 2
 FEATURES_FILE, META_FILE = 'features.pt', 'meta.npz'
-# the per-entry arrays, by their name in the files: the cache's attribute
-ROW_META = {'stamps': '_stamps', 'poses': '_poses', 'covariances': '_covs',
-            'scan_indices': '_scan_indices', 'sessions': '_sessions',
-            'extra_bytes': '_extra_bytes', 'descriptors': '_descriptors'}
 
 
 def save_cache(cache, directory) -> Path:
     """Write a cache's live rows (features.pt) and metadata (meta.npz); returns the dir."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    # clone(): torch.save of a slice would write the whole preallocated storage.
-    rows = {k: t[cache._start:cache._end].clone() for k, t in cache._rows.items()}
-    torch.save(rows, directory / (FEATURES_FILE + '.tmp'))
-    stats = json.dumps(asdict(cache.stats))
+    arrays = export_rows(cache)  # copies: torch.save of a slice writes all its storage
+    torch.save({k[4:]: torch.from_numpy(arrays.pop(k)) for k in list(arrays)
+                if k.startswith('row_')}, directory / (FEATURES_FILE + '.tmp'))
     with open(directory / (META_FILE + '.tmp'), 'wb') as f:
         np.savez(f, version=CACHE_VERSION, feature_shape=np.array(cache.feature_shape),
-                 feature_storage=cache.codec.storage, stamps=cache.stamps, poses=cache.poses,
-                 covariances=cache.covariances, scan_indices=cache.scan_indices,
-                 sessions=cache.sessions, extra_bytes=cache._extra_bytes[cache._start:cache._end],
-                 descriptors=cache.descriptors,
-                 session=cache.session, stats=stats, config=cache.config.model_dump_json())
+                 feature_storage=cache.codec.storage, session=cache.session,
+                 stats=json.dumps(asdict(cache.stats)), config=cache.config.model_dump_json(),
+                 **arrays)
     os.replace(directory / (FEATURES_FILE + '.tmp'), directory / FEATURES_FILE)
     os.replace(directory / (META_FILE + '.tmp'), directory / META_FILE)
     return directory
@@ -74,7 +67,7 @@ def load_cache(cls, directory, config=None):
     if config is None:  # a version 1 config gets today's defaults for what it lacks
         config = cls.config_class.model_validate_json(str(meta['config']))
     descriptors = meta['descriptors'] if 'descriptors' in meta else np.zeros((n, 0))
-    arrays = {key: meta[key] for key in ROW_META if key in meta}
+    arrays = {key: meta[key] for key in cls.row_arrays if key in meta}
     arrays['descriptors'] = descriptors
     return assemble(cls, shape, storage, saved, arrays, config, json.loads(str(meta['stats'])),
                     int(meta['session']))
@@ -82,20 +75,23 @@ def load_cache(cls, directory, config=None):
 
 def export_rows(cache, first: int = 0) -> dict:
     """
-    Copy the live entries from ``first`` on: 'row_' + each stored tensor, and ROW_META.
+    Copy the live entries from ``first`` on: 'row_' + each tensor, and the row arrays.
 
     Rows never change once appended, so a checkpoint writes each one once (checkpoints.py).
     """
     lo, hi = cache._start + first, cache._end
     out = {f'row_{name}': tensor[lo:hi].numpy().copy() for name, tensor in cache._rows.items()}
-    out.update({key: getattr(cache, name)[lo:hi].copy() for key, name in ROW_META.items()})
+    out.update({key: getattr(cache, name)[lo:hi].copy()
+                for key, name in cache.row_arrays.items()})
     return out
 
 
 def assemble(cls, shape, storage: str, saved: dict, arrays: dict, config, stats: dict,
              session: int):
     """
-    Build a cache from stored tensors (in ``storage``) and ROW_META arrays; next session.
+    Build a cache (the next session) from stored tensors (in ``storage``) and row arrays.
+
+    Keys of ``arrays`` that are not row arrays are ignored.
 
     config: the cache's settings; a smaller bound than the saved one trims the oldest entries,
     another ``feature_storage`` re-encodes. Raises ValueError when the tensors and arrays do
@@ -105,14 +101,13 @@ def assemble(cls, shape, storage: str, saved: dict, arrays: dict, config, stats:
     codec = FeatureCodec(storage, shape)
     if not codec.matches(saved, n):
         raise ValueError(f'features do not match the row metadata ({n} x {shape})')
-    descriptors = arrays['descriptors']
     cache = cls(shape, config.model_copy(
-        update={'initial_capacity': max(config.initial_capacity, n)}), descriptors.shape[1])
-    cache._descriptors[:n] = descriptors
+        update={'initial_capacity': max(config.initial_capacity, n)}),
+        arrays['descriptors'].shape[1])
     for name, tensor in codec.transcode(saved, cache.codec).items():
         cache._rows[name][:n].copy_(tensor)
-    for key, name in ROW_META.items():
-        if key in arrays and key != 'descriptors':
+    for key, name in cls.row_arrays.items():
+        if key in arrays:  # a version 1 file has no extra_bytes
             getattr(cache, name)[:n] = arrays[key]
     cache._end = n
     cache._extra_total = int(cache._extra_bytes[:n].sum())
