@@ -35,6 +35,7 @@ detector:
                                          # all_cues: + semantics, intensity; or a .pt path
     device: cpu                          # cpu | cuda
     threads: 1                           # torch threads per call; 0: torch's default
+    blas_threads: 1                      # numpy BLAS threads (idle ones spin beside the ICP); 0: default
     head_batch: 32                       # candidates per head call
     verify_top: 2                        # ranked candidates tried with ICP
     persistence_dir: ''                  # atomic checkpoints of the cache here; '': off

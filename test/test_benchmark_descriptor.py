@@ -10,10 +10,12 @@ descriptor stage <= 20 ms, end to end <= 150 ms on 2 cores.
 Run: ``pytest -m benchmark -s test/test_benchmark_descriptor.py``.
 """
 
+import os
 import time
 
 import numpy as np
 from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+from overlapnet_ros.core.detection.threads import blas_threads
 from overlapnet_ros.core.network.checkpoint import default_weights_path
 from overlapnet_ros.data.scan_files import read_scan
 import pytest
@@ -23,16 +25,23 @@ N_ENTRIES, K, REPEATS = 5000, 10, 30
 
 
 @pytest.mark.benchmark
+@pytest.mark.parametrize('blas', ['one', 'all_cores'])
 @pytest.mark.parametrize('worker_process', [False, True], ids=['icp_in_process',
                                                                'icp_in_child'])
-def test_benchmark_two_stage_search_on_5000_entries(kitti_dir, worker_process):
-    """The ICP in-process, or in a child process as the node runs it (its default)."""
+def test_benchmark_two_stage_search_on_5000_entries(kitti_dir, worker_process, blas):
+    """
+    The ICP in-process, or in a child process as the node runs it (its default).
+
+    numpy's BLAS on one thread (the default, ``blas_threads`` 1) or on every core (the
+    library's default before the detector limited it; a child always runs one).
+    """
     if not default_weights_path().is_file():
         pytest.skip('no shipped model')
     torch.manual_seed(0)
     detector = LoopDetector(DetectorConfig.model_validate(
         {'selector': {'gate': 'none', 'descriptor_top_k': K, 'exclude_recent': 0},
          'odometry': {'source': 'none'}, 'threads': 1,  # the node's default
+         'blas_threads': 1 if blas == 'one' else len(os.sched_getaffinity(0)),
          'verification': {'worker_process': worker_process}}))
     cache, rng = detector.cache, np.random.default_rng(0)
     assert cache.descriptor_dim, 'the shipped model has a descriptor head'
@@ -66,7 +75,8 @@ def test_benchmark_two_stage_search_on_5000_entries(kitti_dir, worker_process):
     detector.close()
     where = 'in a child process' if worker_process else 'in-process'
     print(f'\ntwo-stage search, {N_ENTRIES} cached entries, k = {K}, {REPEATS} queries '
-          f'({torch.get_num_threads()} torch threads, ICP {where}); ICP accepted: '
+          f'({torch.get_num_threads()} torch threads, BLAS threads {set(blas_threads())}, '
+          f'ICP {where}); ICP accepted: '
           f'{result.accepted}')
     for name, values in list(stages.items()) + [('end to end', total)]:
         print(f'  {name:12s} p50 {np.median(values):7.1f} ms, p95 '

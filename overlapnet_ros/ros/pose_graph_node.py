@@ -23,6 +23,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 import numpy as np
 from overlapnet_ros.core.detection import heap
+from overlapnet_ros.core.detection.threads import limit_blas
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
 from overlapnet_ros.core.mapping.trajectory import write_trajectory
 from overlapnet_ros.ros.messages import (diagnostic_status, loop_closure_from_message,
@@ -101,6 +102,7 @@ class PoseGraphNode(Node):
         super().__init__('pose_graph', **node_options)  # e.g. context, parameter_overrides
         self.settings, graph_config = PARAMETERS.declare(self)  # validated, all at once
         self.graph = PoseGraph(graph_config)
+        limit_blas(1)  # GTSAM is single-threaded here; idle BLAS threads would spin beside it
         self.bad_messages = {'odometry': 0, 'loop': 0}
         self.bad_kinds: dict[str, int] = {}  # e.g. 'odometry_stamp', 'loop_size': counts
         self._logged_rejections = self._logged_notices = 0

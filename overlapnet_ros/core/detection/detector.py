@@ -37,6 +37,7 @@ from overlapnet_ros.core.detection.odometry.estimate import OdometryRejected
 from overlapnet_ros.core.detection.scan_store import ScanStore
 from overlapnet_ros.core.detection.scans import EmbeddedScan, SearchResult, TrackedScan
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
+from overlapnet_ros.core.detection.threads import limit_blas
 from overlapnet_ros.core.detection.verification import make_verifier, VerificationConfig
 from overlapnet_ros.core.images.projection import ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
@@ -54,6 +55,8 @@ class DetectorConfig(BaseModel):
                                 'None: the shipped default')
     device: Literal['cpu', 'cuda'] = 'cpu'
     threads: int = Field(0, ge=0, description="torch threads; 0 leaves torch's default")
+    blas_threads: int = Field(1, ge=0, description="numpy's BLAS threads (threads.limit_blas: "
+                              'idle ones spin beside the registration); 0: its default')
     head_batch: int = Field(32, gt=0, description='candidates per head call')
     verify_top: int = Field(2, ge=1, description='ranked candidates tried with ICP')
     keep_scores: bool = Field(False, description='return every candidate score (evaluation)')
@@ -87,6 +90,7 @@ class LoopDetector:
         c = self.config
         if c.threads:
             torch.set_num_threads(c.threads)
+        limit_blas(c.blas_threads)
         if c.device == 'cuda' and not torch.cuda.is_available():
             raise ValueError('device is cuda but no CUDA device is available')
         if model is None:

@@ -9,13 +9,15 @@ arguments and errors travel by pickle; an exception in the child is raised in th
 a RuntimeError carrying its message, and the child goes on. Between requests, at most every
 ``trim_period_s``, the child gives its C heap's free pages back (``heap.trim``): KISS-ICP's
 voxel map and the verification's temporaries otherwise keep the memory they once peaked at.
+The child's numpy BLAS runs on one thread (``threads.limit_blas``): its spinning pool would
+compete with the registration's own threads.
 """
 
 import importlib
 import multiprocessing
 import os
 
-from overlapnet_ros.core.detection import heap
+from overlapnet_ros.core.detection import heap, threads
 
 TRIM_PERIOD_S = 10.0  # the default; the node's own heap: heap_trim_period_s
 
@@ -28,6 +30,7 @@ def _serve(connection, factory: str, args: tuple, niceness: int = 0,
             os.nice(niceness)
         module, name = factory.split(':')
         target = getattr(importlib.import_module(module), name)(*args)
+        threads.limit_blas(1)  # once the target has loaded numpy: the target's own pools work
         connection.send(('ready', None))
     except Exception as error:  # a bad configuration: say so to the parent
         connection.send(('error', f'{type(error).__name__}: {error}'))
