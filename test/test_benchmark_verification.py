@@ -9,10 +9,12 @@ Both backends see the same stored candidate (0.75 m, float16) and the same trans
 search, and are scored by the same fitness / RMSE test; printed per backend: time per
 verification (p50, p95, max), loops accepted, their translation error against the truth,
 false candidates accepted, and how often the two decisions agree.
+numpy's BLAS runs on one thread, as in the detector (``DetectorConfig.blas_threads``).
 Run: ``pytest -m benchmark -s test/test_benchmark_verification.py``.
 """
 
 import numpy as np
+from overlapnet_ros.core.detection.threads import limit_blas
 from overlapnet_ros.core.detection.verification import VerificationConfig, Verifier
 from overlapnet_ros.core.geometry.poses import pose_error, relative_pose, relative_yaw_deg
 from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
@@ -83,6 +85,7 @@ def _report(title, rows):
 @pytest.mark.benchmark
 @pytest.mark.timeout(1800)
 def test_benchmark_verification_backends(kitti_dir):
+    limit_blas(1)
     for title, pairs in (('simulated, seed 3', _simulated_pairs()),
                          ('real KITTI', _kitti_pairs(kitti_dir))):
         summary = _report(title, _compare(pairs))
