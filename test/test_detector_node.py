@@ -19,7 +19,8 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.detection.checkpoints import CheckpointStore, MANIFEST
+from overlapnet_ros.core.detection.checkpoints import (CheckpointStore, MANIFEST, SEGMENT_PREFIX,
+                                                      SEGMENTS)
 from overlapnet_ros.core.detection.feature_cache import FeatureCacheConfig
 from overlapnet_ros.core.detection.loop_record import LABEL, LoopClosure
 from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
@@ -458,6 +459,33 @@ def test_sigint_saves_the_cache_and_a_restart_resumes_it(ros, tmp_path, kitti_sc
     assert code == 0, log
     assert f'restored 3 cached scans from {folder}' in log
     assert len(checkpointed_cache(cache_dir)) == 4
+
+
+def test_a_checkpoint_that_fails_at_shutdown_is_said_and_the_last_one_stays(
+        ros, tmp_path, kitti_scans):
+    node, executor = ros
+    cache_dir, log_path = tmp_path / 'cache', tmp_path / 'node.log'
+    process = start_node(log_path, f'weights:={shipped_model()}', f'persistence_dir:={cache_dir}',
+                         'checkpoint_every_scans:=2', 'diagnostics_period_s:=0.1',
+                         'cloud_reliability:=reliable')
+    try:
+        io = Listener(node)
+        io.wait_ready(executor, process)
+        for k in range(3):
+            io.publish_and_wait(executor, cloud_message(kitti_scans[3 * k], T0 + 0.1 * k),
+                                'scans_searched', process)
+        assert io.values()['checkpoints'] == '1'  # after the first two scans
+        # The next segment's path taken by a folder: its write fails (an OSError, even for
+        # root, where a read-only folder would not be), as on a full disk.
+        (cache_dir / SEGMENTS / f'{SEGMENT_PREFIX}000002.npz').mkdir()
+        code, log = stop(process, log_path)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert code == 0, log
+    assert '3 scans tracked' in log and 'the checkpoint at shutdown failed' in log, log
+    assert CheckpointStore(cache_dir).latest().name == 'checkpoint-000001'
+    assert len(checkpointed_cache(cache_dir)) == 2  # the last complete checkpoint
 
 
 def checkpointed_cache(root: Path):
