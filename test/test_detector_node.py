@@ -19,8 +19,8 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 import numpy as np
-from overlapnet_ros.core.detection.checkpoints import (CheckpointStore, MANIFEST, SEGMENT_PREFIX,
-                                                      SEGMENTS)
+from overlapnet_ros.core.detection.checkpoints import (CheckpointStore, MANIFEST,
+                                                       SEGMENT_PREFIX, SEGMENTS)
 from overlapnet_ros.core.detection.feature_cache import FeatureCacheConfig
 from overlapnet_ros.core.detection.loop_record import LABEL, LoopClosure
 from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
