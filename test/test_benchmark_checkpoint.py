@@ -5,8 +5,9 @@ A synthetic cache of OVERLAPNET_CHECKPOINT_ENTRIES (default 4,000) entries as th
 model stores them (uint8 embeddings of 128 x 450, 256-value descriptors) with a stored
 cloud of 6,000 float16 points each (a KITTI scan prepared for verification: ~36 kB): the
 first checkpoint, which writes everything, then the next after 200 new entries (the node's
-``checkpoint_every_scans``), which writes those only; the bytes written, how long the
-cache's lock is held, and the restore.
+``checkpoint_every_scans``), which writes those only, then one past ``MAX_SEGMENTS`` (set
+to the segments listed so far), which writes every live entry into one segment again; the
+bytes written, how long the cache's lock is held, and the restore.
 """
 
 import os
@@ -14,6 +15,7 @@ import threading
 import time
 
 import numpy as np
+from overlapnet_ros.core.detection import checkpoints
 from overlapnet_ros.core.detection.checkpoints import CheckpointStore
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
 from overlapnet_ros.core.detection.scan_store import ScanStore
@@ -50,7 +52,7 @@ def _written_mb(root, before: set) -> float:
 
 
 @pytest.mark.benchmark
-def test_benchmark_checkpoint_of_a_long_run(tmp_path):
+def test_benchmark_checkpoint_of_a_long_run(tmp_path, monkeypatch):
     n = int(os.environ.get('OVERLAPNET_CHECKPOINT_ENTRIES', '4000'))
     config = FeatureCacheConfig(keyframe_distance_m=0.0, keyframe_angle_deg=0.0,
                                 max_bytes=None)
@@ -62,7 +64,9 @@ def test_benchmark_checkpoint_of_a_long_run(tmp_path):
     print(f'\ncheckpoints of {n} cached entries ({cache.nbytes / 1e6 + scans.nbytes / 1e6:.0f} '
           f'MB in memory):')
     for label, new in (('first (all entries)', 0), (f'next, {EVERY} new entries', EVERY),
-                       (f'next, {EVERY} new entries', EVERY)):
+                       (f'next, {EVERY} new entries', EVERY), (f'merge, {EVERY} new', EVERY)):
+        if label.startswith('merge'):
+            monkeypatch.setattr(checkpoints, 'MAX_SEGMENTS', 3)
         for i in range(len(scans), len(scans) + new):
             _add(cache, scans, i, rng)
         before, lock = set(root.rglob('*')) if root.exists() else set(), TimedLock()
