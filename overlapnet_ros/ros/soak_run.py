@@ -127,15 +127,20 @@ def summarise(samples: list, bound: int | None = None) -> dict:
     return out
 
 
+def _has(sample: dict, key: str) -> bool:
+    """Whether a sample holds a finite value of key (NaN: heap_in_use_mb off glibc, a time)."""
+    return bool(np.isfinite(sample.get(key, np.nan)))
+
+
 def _finite(samples: list, key: str) -> list:
-    """Return the samples' finite values of key (NaN: heap_in_use_mb off glibc, a time)."""
-    return [s[key] for s in samples if np.isfinite(s.get(key, np.nan))]
+    """Return the samples' finite values of key."""
+    return [s[key] for s in samples if _has(s, key)]
 
 
 def _past_bound(past: list) -> dict:
     out, quarter = {}, len(past) // 4
     for key in MEMORY_KEYS:
-        rows = np.array([(s['t_s'] / 60.0, s[key]) for s in past if _finite([s], key)])
+        rows = np.array([(s['t_s'] / 60.0, s[key]) for s in past if _has(s, key)])
         if len(rows) >= 4:
             half = rows[len(rows) // 2:]
             out[key] = {'min': float(rows[:, 1].min()), 'max': float(rows[:, 1].max()),

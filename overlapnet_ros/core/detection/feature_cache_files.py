@@ -66,9 +66,8 @@ def load_cache(cls, directory, config=None):
         raise ValueError(f'{directory}: features do not match meta.npz ({n} x {shape})')
     if config is None:  # a version 1 config gets today's defaults for what it lacks
         config = cls.config_class.model_validate_json(str(meta['config']))
-    descriptors = meta['descriptors'] if 'descriptors' in meta else np.zeros((n, 0))
     arrays = {key: meta[key] for key in cls.row_arrays if key in meta}
-    arrays['descriptors'] = descriptors
+    arrays.setdefault('descriptors', np.zeros((n, 0)))  # version 1: no descriptors
     return assemble(cls, shape, storage, saved, arrays, config, json.loads(str(meta['stats'])),
                     int(meta['session']))
 

@@ -30,7 +30,7 @@ def _serve(connection, factory: str, args: tuple, niceness: int = 0,
             os.nice(niceness)
         module, name = factory.split(':')
         target = getattr(importlib.import_module(module), name)(*args)
-        threads.limit_blas(1)  # once the target has loaded numpy: the target's own pools work
+        threads.limit_blas(1)  # after the target's imports: every BLAS they loaded (scipy's)
         connection.send(('ready', None))
     except Exception as error:  # a bad configuration: say so to the parent
         connection.send(('error', f'{type(error).__name__}: {error}'))
