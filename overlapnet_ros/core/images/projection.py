@@ -127,14 +127,19 @@ def project(points: np.ndarray, config: ProjectionConfig | None = None) -> Range
 
     range_image = np.full(h * w, -1.0, dtype=np.float32)
     range_image[flat] = rng[winner]
-    vertex = np.full((h * w, 3), -1.0, dtype=np.float32)
-    vertex[flat] = xyz[winner]
+    chosen = points[winner]
+    # Images are built as component planes (3, H, W): every operation on them is then a
+    # contiguous vector op (the (H, W, 3) layout made the normals 10x slower), and the
+    # network's (C, H, W) input takes them as they are. The (H, W, 3) fields are views.
+    vertex = np.full((3, h * w), -1.0, dtype=np.float32)
+    for axis in range(3):
+        vertex[axis, flat] = chosen[:, axis]
     intensity = np.full(h * w, -1.0, dtype=np.float32)
-    intensity[flat] = points[winner, 3] if points.shape[1] == 4 else 0.0
+    intensity[flat] = chosen[:, 3] if points.shape[1] == 4 else 0.0
     range_image = range_image.reshape(h, w)
-    vertex = vertex.reshape(h, w, 3)
-    return RangeImages(range_m=range_image, vertex=vertex,
-                       normal=normal_map(range_image, vertex),
+    vertex = vertex.reshape(3, h, w)
+    return RangeImages(range_m=range_image, vertex=np.moveaxis(vertex, 0, -1),
+                       normal=np.moveaxis(_normal_planes(range_image, vertex), 0, -1),
                        intensity=intensity.reshape(h, w))
 
 
@@ -142,27 +147,35 @@ def normal_map(range_image: np.ndarray, vertex: np.ndarray) -> np.ndarray:
     """
     Compute normals from the right neighbour (wrapping at the 360 degree seam) and below.
 
-    n = normalise(normalise(v - p) x normalise(u - p)) for pixel p, right neighbour u and
-    lower neighbour v; -1 where p, u or v is empty or degenerate, and on the last row.
-    range_image: (H, W) float32; vertex: (H, W, 3) float32. Returns (H, W, 3) float32.
+    n = normalise((v - p) x (u - p)) for pixel p, right neighbour u and lower neighbour v;
+    -1 where p, u or v is empty or degenerate, and on the last row. range_image: (H, W)
+    float32; vertex: (H, W, 3) float32. Returns (H, W, 3) float32 (a view of planes).
     """
+    planes = np.ascontiguousarray(np.moveaxis(vertex, -1, 0), dtype=np.float32)
+    return np.moveaxis(_normal_planes(range_image, planes), 0, -1)
+
+
+def _normal_planes(range_image: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """normal_map on vertex planes (3, H, W); returns normal planes (3, H, W)."""
     h, w = range_image.shape
-    # Component planes (3, H-1, W) keep every operation a contiguous vector op.
-    planes = np.moveaxis(vertex, -1, 0)
     p = planes[:, :-1]
-    du = np.roll(planes, -1, axis=2)[:, :-1] - p
+    du = np.empty((3, h - 1, w), dtype=np.float32)  # right neighbour, column 0 after W-1
+    np.subtract(planes[:, :-1, 1:], p[:, :, :-1], out=du[:, :, :-1])
+    np.subtract(planes[:, :-1, :1], p[:, :, -1:], out=du[:, :, -1:])
     dv = planes[:, 1:] - p
-    valid = (range_image[:-1] > 0) & (np.roll(range_image, -1, axis=1)[:-1] > 0)
-    valid &= range_image[1:] > 0
-    with np.errstate(invalid='ignore', divide='ignore'):
-        du /= np.sqrt(np.einsum('chw,chw->hw', du, du))
-        dv /= np.sqrt(np.einsum('chw,chw->hw', dv, dv))
-        n = np.stack([dv[1] * du[2] - dv[2] * du[1],
-                      dv[2] * du[0] - dv[0] * du[2],
-                      dv[0] * du[1] - dv[1] * du[0]])
-        norm = np.sqrt(np.einsum('chw,chw->hw', n, n))
-        n /= norm
-    valid &= (norm > 0) & np.isfinite(n).all(axis=0)
-    normal = np.full((h, w, 3), -1.0, dtype=np.float32)
-    normal[:-1][valid] = np.moveaxis(n, 0, -1)[valid]
+    filled = range_image > 0
+    valid = filled[:-1] & filled[1:]
+    valid[:, :-1] &= filled[:-1, 1:]
+    valid[:, -1] &= filled[:-1, 0]
+    # The authors normalise u - p and v - p first; the direction of the cross product does
+    # not depend on it (the normals differ by float rounding, < 2e-5).
+    n = np.empty((3, h - 1, w), dtype=np.float32)
+    for axis in range(3):
+        a, b = (axis + 1) % 3, (axis + 2) % 3
+        np.multiply(dv[a], du[b], out=n[axis])
+        n[axis] -= dv[b] * du[a]
+    norm = np.sqrt(np.einsum('chw,chw->hw', n, n))
+    valid &= norm > 0  # a repeated point, or u - p parallel to v - p
+    normal = np.full((3, h, w), -1.0, dtype=np.float32)
+    np.divide(n, norm, out=normal[:, :-1], where=valid)
     return normal
