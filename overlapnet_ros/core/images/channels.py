@@ -11,8 +11,8 @@ default channel order is range, normal, semantic, intensity).
 from typing import Literal
 
 import numpy as np
-from overlapnet_ros.core.images.projection import (pixel_coordinates, project, ProjectionConfig,
-                                                   RangeImages)
+from overlapnet_ros.core.images.projection import (finite_rows, pixel_coordinates, project,
+                                                   ProjectionConfig, RangeImages)
 from pydantic import BaseModel, ConfigDict, model_validator
 
 ChannelName = Literal['range', 'normal', 'intensity', 'semantic']
@@ -81,7 +81,7 @@ def pixel_owner(points: np.ndarray, config: ProjectionConfig) -> np.ndarray:
     points = np.asarray(points, dtype=np.float32)
     rows, cols, rng = pixel_coordinates(points[:, :3], config)
     keep = (rng > config.min_range_m) & (rng < config.max_range_m)
-    keep &= np.isfinite(points).all(axis=1)
+    keep &= finite_rows(points)
     idx = np.flatnonzero(keep)
     flat = rows[idx] * config.width + cols[idx]
     best = np.full(config.height * config.width, np.inf, dtype=np.float32)

@@ -9,6 +9,7 @@ data``). Fields are found by name, so any order, padding and mix of types decode
 from dataclasses import dataclass
 
 import numpy as np
+from overlapnet_ros.core.images.projection import finite_rows
 
 # sensor_msgs/PointField datatype codes.
 DATATYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
@@ -127,7 +128,7 @@ def decode_fields(fields: list, data, height: int, width: int, point_step: int,
             points[:, column] = 0.0
         else:
             points[:, column] = _first(cloud[name])
-    finite = np.isfinite(points[:, :3]).all(axis=1)
+    finite = finite_rows(points[:, :3])
     n_dropped = int(len(cloud) - np.count_nonzero(finite))
     times = None if time_name is None else _first(cloud[time_name]).astype(np.float64)
     labels, probabilities = _semantics(cloud, fields) if semantics else (None, None)

@@ -61,6 +61,15 @@ class RangeImages:
         return ~(self.normal == -1.0).all(axis=-1)
 
 
+def finite_rows(values: np.ndarray) -> np.ndarray:
+    """(N,) bool: rows of an (N, C) array whose values are all finite."""
+    # per column: .all(axis=1) over a short axis is ~20x slower (3 ms for a 124k-point cloud)
+    finite = np.isfinite(values[:, 0])
+    for column in range(1, values.shape[1]):
+        finite &= np.isfinite(values[:, column])
+    return finite
+
+
 def pixel_coordinates(points_xyz: np.ndarray, config: ProjectionConfig):
     """
     Image row, column and range of each point (eq. 1), without any range filter.
