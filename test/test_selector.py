@@ -75,6 +75,25 @@ def test_gate_matches_brute_force_chain_on_a_loop(gate_kind):
     np.testing.assert_allclose(gate.mahalanobis, every[gate.rows])
 
 
+@pytest.mark.parametrize('gate_kind', ['se3', 'position'])
+def test_the_gate_solves_only_rows_it_may_keep_and_keeps_the_same(gate_kind):
+    # A longer drive (3 laps, 1,200 scans) with a place extent: most rows are far away.
+    poses, cums = _loop_trajectory(n=1200, radius=60.0)
+    i = len(poses) - 1
+    config = SelectorConfig(exclude_recent=100, gate=gate_kind)
+    every = gate_distances(gate_kind, poses[i], cums[i], poses, cums, config.place_radius_m)
+    cut = gate_distances(gate_kind, poses[i], cums[i], poses, cums, config.place_radius_m,
+                         cutoff=config.gate_radius)
+    solved = np.isfinite(cut)
+    assert 0 < solved.sum() < len(poses) // 2  # most rows skipped
+    np.testing.assert_array_equal(cut[solved], every[solved])
+    assert np.all(every[~solved] > config.gate_radius)  # a skipped row was never kept
+    assert np.all(solved[every <= config.gate_radius])
+    gate = gate_candidates(config, i, np.arange(i + 1), poses[i], cums[i], poses, cums)
+    assert len(gate.rows) and np.all(np.isfinite(gate.mahalanobis))
+    np.testing.assert_array_equal(gate.mahalanobis, every[gate.rows])
+
+
 def _relative_samples(rng, n, cov):
     """Query at the origin; n candidates whose true pose is the query's: T_ji = exp(eps)."""
     eps = rng.multivariate_normal(np.zeros(6), cov, size=n)

@@ -103,7 +103,8 @@ def gate_candidates(config: SelectorConfig, query_scan_index: int, scan_indices:
             gated &= np.asarray(sessions)[rows] == query_session
         if gated.any():
             dist[gated] = gate_distances(config.gate, query_pose, query_cov, poses_r[gated],
-                                         covs_r[gated], config.place_radius_m)
+                                         covs_r[gated], config.place_radius_m,
+                                         cutoff=config.gate_radius)
             metres[gated] = np.linalg.norm(poses_r[gated][:, :3, 3] - query_pose[:3, 3], axis=1)
         keep = ~gated | (dist <= config.gate_radius)
         rows, dist, metres = rows[keep], dist[keep], metres[keep]
@@ -119,22 +120,24 @@ def gate_candidates(config: SelectorConfig, query_scan_index: int, scan_indices:
 
 
 def gate_distances(gate: str, query_pose, query_cov, poses, covs,
-                   place_radius_m: float = 0.0) -> np.ndarray:
+                   place_radius_m: float = 0.0, cutoff: float = np.inf) -> np.ndarray:
     """
     Mahalanobis distances (K,) of the query to K candidates along the odometry chain.
 
     gate 'se3' or 'position'; query_pose (4, 4), query_cov (6, 6) P of the query; poses
     (K, 4, 4), covs (K, 6, 6) of the candidates. The distance is to the nearest pure offset
     of at most ``place_radius_m`` from the candidate (0: the candidate's pose itself).
+    cutoff: candidates provably beyond it get inf unsolved (``mahalanobis_to_ball``).
     """
     cov = relative_covariance(query_pose, query_cov, covs)  # of T_ji, body frame of i
     t_ij = lie.inverse(query_pose)[None] @ poses  # candidate j in the query frame
     if gate == 'se3':
-        return mahalanobis_to_ball(lie.log(t_ij), cov, place_radius_m)
+        return mahalanobis_to_ball(lie.log(t_ij), cov, place_radius_m, cutoff=cutoff)
     # The position of j in frame i under T_ji exp(eps): dt = -rho + [t_ij]x phi.
     jac = np.concatenate([-np.broadcast_to(np.eye(3), (len(poses), 3, 3)),
                           lie.hat(t_ij[:, :3, 3])], axis=2)
-    return mahalanobis_to_ball(t_ij[:, :3, 3], lie.transport(cov, jac), place_radius_m)
+    return mahalanobis_to_ball(t_ij[:, :3, 3], lie.transport(cov, jac), place_radius_m,
+                               cutoff=cutoff)
 
 
 def rank_candidates(overlaps, mahalanobis_distances=None,

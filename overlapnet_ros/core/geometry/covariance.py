@@ -148,7 +148,8 @@ def chi_square_radius(probability: float, dof: int) -> float:
 
 
 def mahalanobis_to_ball(xi: np.ndarray, cov: np.ndarray, radius: float,
-                        min_variance: float = 1e-12, iterations: int = 100) -> np.ndarray:
+                        min_variance: float = 1e-12, iterations: int = 100,
+                        cutoff: float = np.inf) -> np.ndarray:
     """
     Mahalanobis distances of (K, D) vectors to the ball {(y, 0): |y| <= radius}.
 
@@ -160,9 +161,21 @@ def mahalanobis_to_ball(xi: np.ndarray, cov: np.ndarray, radius: float,
     radius 0 is ``mahalanobis``. The rotation part is conditioned out exactly (Schur
     complement); the ball constraint is a trust-region problem solved by bisection on its
     multiplier (log scale). Returns (K,).
+
+    cutoff: rows (of a 2-D ``xi``) whose distance is provably above it are not solved and
+    get inf: those with ``(|x_a| - radius) / sqrt(trace(cov_aa) + min_variance) > cutoff``,
+    a lower bound (the position part alone, under its marginal covariance, whose largest
+    variance is at most its trace). A gate then solves only the rows it may keep.
     """
     xi = np.asarray(xi, dtype=np.float64)
     cov = np.broadcast_to(np.asarray(cov, dtype=np.float64), xi.shape + xi.shape[-1:])
+    if np.isfinite(cutoff) and xi.ndim == 2:
+        offset = np.sqrt(np.einsum('ki,ki->k', xi[:, :3], xi[:, :3]))
+        spread = np.einsum('kii->k', cov[:, :3, :3]) + min_variance
+        near = np.maximum(offset - radius, 0.0) <= cutoff * np.sqrt(spread)
+        out = np.full(len(xi), np.inf)
+        out[near] = mahalanobis_to_ball(xi[near], cov[near], radius, min_variance, iterations)
+        return out
     if radius <= 0 or not len(xi):
         return mahalanobis(xi, cov, min_variance)
     vals, vecs = np.linalg.eigh(cov)
