@@ -10,6 +10,7 @@ import numpy as np
 from overlapnet_ros.core.detection.odometry.config import OdometryConfig
 from overlapnet_ros.core.detection.odometry.drift import DriftModel
 from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate, OdometryRejected
+from overlapnet_ros.core.detection.registration import squared_norms
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import chain_increment, covariance_ros
 
@@ -121,8 +122,9 @@ class KissOdometry:
     def _crop(self, points: np.ndarray) -> np.ndarray:
         """KISS-ICP's range crop without deskew, in numpy (its copy in and out is 10 ms)."""
         data = self.kiss_config.data
-        distance = np.sqrt(np.einsum('ij,ij->i', points, points))
-        return points[(distance < data.max_range) & (distance > data.min_range)]
+        distance = np.sqrt(squared_norms(points))
+        return np.compress((distance < data.max_range) & (distance > data.min_range), points,
+                           axis=0)
 
     def _map_tree(self):
         """
