@@ -14,19 +14,13 @@ voxels). Each returns the (4, 4) pose of the source (the stored candidate) in th
 import os
 
 import numpy as np
+from overlapnet_ros.core.images.projection import squared_norms
 
 
 def within_range(xyz: np.ndarray, max_range_m: float) -> np.ndarray:
     """Return the (N, 3) points no farther than ``max_range_m`` from the sensor."""
+    # np.compress: a boolean row mask took 1.8 ms more for a 124k-point cloud
     return np.compress(squared_norms(xyz) <= max_range_m ** 2, xyz, axis=0)
-
-
-def squared_norms(xyz: np.ndarray) -> np.ndarray:
-    """(N,) x^2 + y^2 + z^2 of (N, 3+) points, column by column."""
-    # For a 124k-point cloud 0.3 ms; einsum over the rows 0.8, a boolean row mask (rather
-    # than np.compress) 1.8 ms more.
-    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    return x * x + y * y + z * z
 
 
 class QueryMap:

@@ -61,6 +61,13 @@ class RangeImages:
         return ~(self.normal == -1.0).all(axis=-1)
 
 
+def squared_norms(xyz: np.ndarray) -> np.ndarray:
+    """(N,) x^2 + y^2 + z^2 of (N, 3+) points, column by column."""
+    # 0.2-0.3 ms for a 124k-point cloud, einsum over the rows 0.8 (the same values)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    return x * x + y * y + z * z
+
+
 def finite_rows(values: np.ndarray) -> np.ndarray:
     """(N,) bool: rows of an (N, C) array whose values are all finite."""
     # per column: .all(axis=1) over a short axis is ~20x slower (3 ms for a 124k-point cloud)
@@ -78,7 +85,7 @@ def pixel_coordinates(points_xyz: np.ndarray, config: ProjectionConfig):
     (clipped to the image) and range (N,) float32.
     """
     xyz = np.asarray(points_xyz, dtype=np.float32)
-    rng = np.sqrt(np.einsum('ij,ij->i', xyz, xyz))
+    rng = np.sqrt(squared_norms(xyz))
     with np.errstate(invalid='ignore', divide='ignore'):
         rows, cols = _pixels(xyz, rng, config)
     return rows, cols, rng
@@ -117,7 +124,7 @@ def project(points: np.ndarray, config: ProjectionConfig | None = None) -> Range
     if points.ndim != 2 or points.shape[1] not in (3, 4):
         raise ValueError(f'points must be (N, 3) or (N, 4), got shape {points.shape}')
     xyz = points[:, :3]
-    rng = np.sqrt(np.einsum('ij,ij->i', xyz, xyz))
+    rng = np.sqrt(squared_norms(xyz))
     # NaN/inf coordinates give a NaN/inf range, which fails both comparisons.
     keep = (rng > config.min_range_m) & (rng < config.max_range_m)
     h, w = config.height, config.width

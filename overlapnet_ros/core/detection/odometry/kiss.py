@@ -10,9 +10,9 @@ import numpy as np
 from overlapnet_ros.core.detection.odometry.config import OdometryConfig
 from overlapnet_ros.core.detection.odometry.drift import DriftModel
 from overlapnet_ros.core.detection.odometry.estimate import OdometryEstimate, OdometryRejected
-from overlapnet_ros.core.detection.registration import squared_norms
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import chain_increment, covariance_ros
+from overlapnet_ros.core.images.projection import squared_norms
 
 
 # Step sigmas (x y z m, roll pitch yaw rad) of a reset: where the new map starts is unknown.
