@@ -68,7 +68,7 @@ detector:
         max_points_per_voxel: 20
         deskew: false                    # uses the cloud's per-point time field
         max_iterations: 500
-        convergence_criterion: 0.001     # KISS-ICP's own: 0.0001 (30 % more CPU)
+        convergence_criterion: 0.002     # KISS-ICP's own: 0.0001 (~1.7x the CPU)
         max_threads: 0                   # 0: all cores
         initial_threshold_m: 2.0
         min_motion_m: 0.1

@@ -28,8 +28,8 @@ class InternalOdometryConfig(BaseModel):
     deskew: bool = Field(False, description='needs per-point times (0-1) passed to update()')
     max_iterations: int = Field(500, gt=0)
     convergence_criterion: float = Field(
-        1e-3, gt=0, description='ICP stops when a step is below it (KISS-ICP: 1e-4; 1e-3 '
-        'took 30 % less CPU for 3 % more ATE over the demo drive)')
+        2e-3, gt=0, description='ICP stops when a step is below it (KISS-ICP: 1e-4; over the '
+        'demo drive 1e-3 took 30 % less CPU for 3 % more ATE, 2e-3 15 % less again for 2 %)')
     max_threads: int = Field(
         0, ge=0, description='threads of the registration; 0: all cores (on 2 busy cores, 1 '
         'thread made it slower than 10 Hz)')
