@@ -7,21 +7,11 @@ place extent), solved for every row, and with the gate's cutoff (the rows provab
 the gate skipped, as ``gate_candidates`` does), in the same run.
 """
 
-import time
-
 import numpy as np
 from overlapnet_ros.core.detection.selector import gate_distances, SelectorConfig
 import pytest
+from test_benchmark_data import timed
 from test_selector import _loop_trajectory
-
-
-def _p50_ms(function, repeats=20):
-    runs = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        runs.append(time.perf_counter() - start)
-    return 1e3 * np.median(runs), result
 
 
 @pytest.mark.benchmark
@@ -34,8 +24,9 @@ def test_benchmark_gate_over_the_cache(gate):
         eligible = slice(0, n - 1 - config.exclude_recent)
         args = (gate, poses[-1], cums[-1], poses[eligible], cums[eligible],
                 config.place_radius_m)
-        every_ms, every = _p50_ms(lambda: gate_distances(*args))
-        cut_ms, cut = _p50_ms(lambda: gate_distances(*args, cutoff=config.gate_radius))
+        every_ms = np.median(timed(lambda: gate_distances(*args), 20))
+        cut_ms = np.median(timed(lambda: gate_distances(*args, cutoff=config.gate_radius), 20))
+        every, cut = gate_distances(*args), gate_distances(*args, cutoff=config.gate_radius)
         kept = every <= config.gate_radius
         assert np.array_equal(cut[kept], every[kept])
         assert not np.any(cut[~kept] <= config.gate_radius)

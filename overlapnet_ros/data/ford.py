@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from overlapnet_ros.core.geometry.rigid import rigid_poses
+from overlapnet_ros.core.images.projection import finite_rows
 from scipy.io import loadmat
 from scipy.spatial.transform import Rotation
 
@@ -85,4 +86,4 @@ class FordCampusSequence:
                 value = np.asarray(getattr(scan, name), dtype=np.float32).ravel()
                 points[:, 3] = value / 255.0 if value.max(initial=0) > 1 else value
                 break
-        return points[np.isfinite(points).all(axis=1)]
+        return points[finite_rows(points)]

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+from overlapnet_ros.core.images.projection import finite_rows
 
 
 def read_scan(path) -> np.ndarray:
@@ -82,4 +83,4 @@ def _read_pcd(path: Path) -> np.ndarray:
     columns = [cloud['x'], cloud['y'], cloud['z']]
     columns.append(cloud['intensity'] if 'intensity' in dtype.names else np.zeros(len(cloud)))
     points = np.stack(columns, axis=1).astype(np.float32)
-    return points[np.isfinite(points).all(axis=1)]
+    return points[finite_rows(points)]

@@ -12,7 +12,7 @@ from typing import Literal
 
 import numpy as np
 from overlapnet_ros.core.geometry.poses import relative_pose, relative_yaw_deg, transform_points
-from overlapnet_ros.core.images.projection import _pixels, ProjectionConfig
+from overlapnet_ros.core.images.projection import _pixels, ProjectionConfig, squared_norms
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -44,7 +44,7 @@ def range_image(points_xyz: np.ndarray, config: GroundTruthConfig) -> np.ndarray
     one thread: ~3 ms for a 124k-point scan, and no thread contention in parallel jobs.
     """
     projection = config.projection()
-    rng = np.sqrt(np.einsum('ij,ij->i', points_xyz, points_xyz))
+    rng = np.sqrt(squared_norms(points_xyz))
     keep = np.flatnonzero((rng > 0) & (rng < config.max_range_m))
     rows, cols = _pixels(points_xyz[keep], rng[keep], projection)
     best = np.full(config.height * config.width, np.inf, dtype=np.float32)

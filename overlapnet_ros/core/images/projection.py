@@ -159,20 +159,14 @@ def project(points: np.ndarray, config: ProjectionConfig | None = None) -> Range
                        intensity=intensity.reshape(h, w))
 
 
-def normal_map(range_image: np.ndarray, vertex: np.ndarray) -> np.ndarray:
+def _normal_planes(range_image: np.ndarray, planes: np.ndarray) -> np.ndarray:
     """
     Compute normals from the right neighbour (wrapping at the 360 degree seam) and below.
 
     n = normalise((v - p) x (u - p)) for pixel p, right neighbour u and lower neighbour v;
     -1 where p, u or v is empty or degenerate, and on the last row. range_image: (H, W)
-    float32; vertex: (H, W, 3) float32. Returns (H, W, 3) float32 (a view of planes).
+    float32; planes: (3, H, W) float32 vertex planes. Returns (3, H, W) float32 planes.
     """
-    planes = np.ascontiguousarray(np.moveaxis(vertex, -1, 0), dtype=np.float32)
-    return np.moveaxis(_normal_planes(range_image, planes), 0, -1)
-
-
-def _normal_planes(range_image: np.ndarray, planes: np.ndarray) -> np.ndarray:
-    """normal_map on vertex planes (3, H, W); returns normal planes (3, H, W)."""
     h, w = range_image.shape
     p = planes[:, :-1]
     du = np.empty((3, h - 1, w), dtype=np.float32)  # right neighbour, column 0 after W-1

@@ -7,6 +7,7 @@ one baseline all have the same shape, so a database is one stacked array.
 """
 
 import numpy as np
+from overlapnet_ros.core.images.projection import finite_rows
 
 
 def xyz_of(points: np.ndarray) -> np.ndarray:
@@ -15,7 +16,7 @@ def xyz_of(points: np.ndarray) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f'points must be (N, 3) or (N, 4), got shape {points.shape}')
     xyz = points[:, :3].astype(np.float64)
-    return xyz[np.isfinite(xyz).all(axis=1)]
+    return xyz[finite_rows(xyz)]
 
 
 class Baseline:
