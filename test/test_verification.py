@@ -57,6 +57,24 @@ def test_yaw_seeded_icp_recovers_turned_scans_where_identity_fails(kitti, verifi
         assert result.fitness > 0.6 and result.rmse < verifier.config.max_rmse_m
 
 
+def test_refine_polishes_a_close_guess_and_rejects_a_wrong_one(kitti, verifier):
+    """Refine (a followed loop): the finest stage alone, from a guess 0.5 m and 2 deg off."""
+    query, pose_query = _rotated_query(kitti, 120)
+    truth = relative_pose(kitti.poses[0], pose_query)
+    close = truth @ yaw_pose(2.0)
+    close[:2, 3] += 0.4, -0.3
+    full = verifier.verify(query, kitti[0], 0.0, initial_guess=close)
+    refined = verifier.verify(query, kitti[0], 0.0, initial_guess=close, refine=True)
+    print(f'refine: {_errors(truth, refined.pose)}, {1e3 * refined.time_s:.0f} ms; '
+          f'full: {_errors(truth, full.pose)}, {1e3 * full.time_s:.0f} ms')
+    assert refined.accepted and full.accepted
+    t_err, r_err = _errors(truth, refined.pose)
+    assert t_err < 0.1 and r_err < 0.5
+    wrong = verifier.verify(query, kitti[0], 0.0, initial_guess=truth @ yaw_pose(90.0),
+                            refine=True)
+    assert not wrong.accepted
+
+
 def test_covariance_is_ros_ordered_floored_and_fits_the_loop_record(kitti, verifier):
     result = verifier.verify(kitti[5], kitti[0],
                              float(relative_yaw_deg(kitti.poses[5], kitti.poses[0])))

@@ -138,22 +138,23 @@ def translation_search(source, target: QueryMap, guess, config):
     return best
 
 
-def kiss_icp_stages(registration, source, target: QueryMap, guess, config):
-    """Run kiss-icp's point-to-point ICP per stage, coarse to fine."""
+def kiss_icp_stages(registration, source, target: QueryMap, guess, config,
+                    fine_only: bool = False):
+    """Run kiss-icp's point-to-point ICP per stage, coarse to fine (or the finest alone)."""
     from kiss_icp.voxelization import voxel_down_sample
-    pose = guess
-    for voxel, max_corr, kernel in zip(config.stage_voxels_m,
-                                       config.stage_max_correspondence_m,
-                                       config.stage_kernels):
+    pose, first = guess, len(config.stage_voxels_m) - 1 if fine_only else 0
+    for voxel, max_corr, kernel in zip(config.stage_voxels_m[first:],
+                                       config.stage_max_correspondence_m[first:],
+                                       config.stage_kernels[first:]):
         moving = voxel_down_sample(source, 1.5 * voxel)
         pose = registration.align_points_to_map(moving, target.hash_map(voxel), pose,
                                                 max_corr, kernel)
     return pose
 
 
-def small_gicp_stages(source, target: QueryMap, guess, config):
+def small_gicp_stages(source, target: QueryMap, guess, config, fine_only: bool = False):
     """
-    Run the stages with small_gicp's VGICP.
+    Run the stages with small_gicp's VGICP (``fine_only``: the finest alone).
 
     The target's point covariances (10 neighbours) go into Gaussian voxels of each
     stage's size; the source's points are taken at 1.5 x the finest stage voxel.
@@ -163,7 +164,7 @@ def small_gicp_stages(source, target: QueryMap, guess, config):
         source, downsampling_resolution=1.5 * config.stage_voxels_m[-1],
         num_threads=target.threads)
     pose = guess
-    for voxel in config.stage_voxels_m:
+    for voxel in config.stage_voxels_m[-1:] if fine_only else config.stage_voxels_m:
         pose = small_gicp.align(target.gaussian_map(voxel), source_cloud,
                                 init_T_target_source=pose, num_threads=target.threads,
                                 max_iterations=config.gicp_max_iterations).T_target_source

@@ -159,7 +159,7 @@ class Verifier:
 
     def verify(self, query_points: np.ndarray | None, candidate_points: np.ndarray,
                yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None,
-               query_key=None) -> Verification:
+               query_key=None, refine: bool = False) -> Verification:
         """
         Register the query scan to the candidate scan and test the result.
 
@@ -170,7 +170,8 @@ class Verifier:
         query-in-candidate guess replacing it (the translation search is centred on it).
         query_key: any hashable naming the query scan (e.g. its stamp): the query's map is
         then built once and reused while the key stays the same (query_points may then be
-        None after the first call).
+        None after the first call). refine: ``initial_guess`` is already close (a followed
+        loop, ``tracking``): the finest stage alone, no translation search; the same test.
         """
         start = time.perf_counter()
         c = self.config
@@ -182,9 +183,9 @@ class Verifier:
                                 'too_few_points', start)
         # The stored candidate moves onto the live query: candidate in the query's frame.
         moving = lie.inverse(guess)
-        if c.translation_search_m > 0:
+        if c.translation_search_m > 0 and not refine:
             moving = translation_search(candidate, query, moving, c)
-        moving = self._icp(candidate, query, moving)
+        moving = self._icp(candidate, query, moving, refine)
         return self._score(candidate, query, moving, start)
 
     def _query_map(self, query_points, query_key) -> QueryMap:
@@ -195,11 +196,12 @@ class Verifier:
             self._query = (query_key, QueryMap(query_points, self.config))
         return self._query[1]
 
-    def _icp(self, source, target, guess):
+    def _icp(self, source, target, guess, fine_only: bool = False):
         """Register ``source`` points to ``target``, coarse to fine: (4, 4)."""
         if self.config.backend == 'small_gicp':
-            return small_gicp_stages(source, target, guess, self.config)
-        return kiss_icp_stages(self._registration, source, target, guess, self.config)
+            return small_gicp_stages(source, target, guess, self.config, fine_only)
+        return kiss_icp_stages(self._registration, source, target, guess, self.config,
+                               fine_only)
 
     def _score(self, source, target, moving, start):
         """Fitness, RMSE and covariance of ``moving`` (source in the target's frame)."""
@@ -253,14 +255,14 @@ class ProcessVerifier(Verifier):
 
     def verify(self, query_points: np.ndarray | None, candidate_points: np.ndarray,
                yaw_deg: float = 0.0, initial_guess: np.ndarray | None = None,
-               query_key=None) -> Verification:
+               query_key=None, refine: bool = False) -> Verification:
         """``Verifier.verify`` in the child; a repeated query key sends no points again."""
         query = None
         if query_points is not None and (query_key is None or query_key != self._sent_key):
             query = np.ascontiguousarray(np.asarray(query_points)[:, :3], dtype=np.float32)
         self._sent_key = None  # unknown until the child has answered
         result = self._remote.call('verify', query, np.asarray(candidate_points),
-                                   float(yaw_deg), initial_guess, query_key)
+                                   float(yaw_deg), initial_guess, query_key, refine)
         self._sent_key = query_key
         return self._record(result)
 
