@@ -118,3 +118,7 @@ detector:
       min_fitness: 0.5
       max_rmse_m: 0.25
       min_sigmas: [0.05, 0.05, 0.05, 0.005, 0.005, 0.005]
+    tracking:                            # follow the last verified loop with the odometry
+      enabled: true                      # false: every scan gets the full search (the paper)
+      max_gap_scans: 30                  # at most 30 scans after the loop
+      max_offset_m: 5.0                  # the predicted keyframe at most 5 m off

@@ -75,8 +75,10 @@ def test_bag_replay_into_the_nodes_closes_true_loops_and_no_false_one(kitti_dir,
               'exclude_recent': 5, 'gate': 'none', 'threads': 1,
               'queue_size': n,  # a slow search on a busy machine must not drop a scan
               'search_yield_backlog': 0,
-              # every scan cached (no keyframe rule), so that every pair is counted below
+              # every scan cached (no keyframe rule) and fully searched (no loop followed
+              # to a single candidate), so that every pair is counted below
               'cache.keyframe_distance_m': 0.0, 'cache.keyframe_angle_deg': 0.0,
+              'tracking.enabled': False,
               # let the foreign scans into the cache, so that the heads and the verification
               # must refuse them (the odometry would: test_admission.py)
               'odometry.internal.min_inlier_fraction': 0.0}

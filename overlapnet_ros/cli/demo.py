@@ -94,8 +94,8 @@ def run(args) -> int:
             [r['translation_error_m'] for r in true_loops])) if true_loops else None,
         'ate_m': {'odometry': ate_odometry, 'pose_graph': ate_graph},
         'detector': {k: diag.get(k) for k in sorted(diag) if k.startswith(
-            ('scans_', 'candidates', 'heads', 'icp', 'loops', 'intake_ms', 'search_ms',
-             'odometry_ms', 'queue_wait_ms', 'verify_ms', 'loop_ms', 'rss_mb'))},
+            ('scans_', 'candidates', 'heads', 'icp', 'loops', 'follow', 'intake_ms',
+             'search_ms', 'odometry_ms', 'queue_wait_ms', 'verify_ms', 'loop_ms', 'rss_mb'))},
         'exit_codes': run_result['exit_codes'], 'replay': run_result['replay'],
         'wall_s': round(time.perf_counter() - start, 1),
     }
@@ -121,7 +121,8 @@ def _print_summary(summary: dict, out: Path):
           f'tracked {d.get("scans_tracked")}, not tracked {d.get("scans_dropped_odometry")}; '
           f'searched {d.get("scans_searched")}, dropped for load {d.get("scans_dropped_load")})')
     print(f'  loops published         {summary["loops_published"]}, true (GT overlap > 0.3) '
-          f'{summary["loops_true"]}: precision {summary["precision"]}')
+          f'{summary["loops_true"]}: precision {summary["precision"]}; '
+          f'{d.get("loops_followed")} of them followed from the last loop')
     print(f'  recall                  {summary["recall"]} of '
           f'{summary["queries_with_true_loop"]} revisiting scans')
     if ate['odometry'] is not None:

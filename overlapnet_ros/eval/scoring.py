@@ -100,9 +100,10 @@ def detector_for_evaluation(detector_config, config: EvaluationConfig, queries, 
     """
     Build the pipeline as the node does, set up for one scoring pass.
 
-    keep_scores on; the protocol's exclude_recent; odometry internal (KISS-ICP) or none for
-    'drift'; the projection takes the model's image size unless the config sets one; the
-    selector is a ScoringSelector. Returns (detector, the DetectorConfig used).
+    keep_scores on, loop tracking off (every query's full candidate scores); the protocol's
+    exclude_recent; odometry internal (KISS-ICP) or none for 'drift'; the projection takes
+    the model's image size unless the config sets one; the selector is a ScoringSelector.
+    Returns (detector, the DetectorConfig used).
     """
     from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
     from overlapnet_ros.core.network.checkpoint import load_checkpoint, weights_path
@@ -111,6 +112,7 @@ def detector_for_evaluation(detector_config, config: EvaluationConfig, queries, 
         model = load_checkpoint(weights_path(detector_config.weights))
     data = detector_config.model_dump(mode='json')
     data['keep_scores'] = True
+    data['tracking']['enabled'] = False
     data['selector']['exclude_recent'] = config.exclude_recent
     data['odometry']['source'] = 'internal' if config.odometry == 'internal' else 'none'
     if 'projection' not in detector_config.model_fields_set:

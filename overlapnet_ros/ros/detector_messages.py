@@ -250,6 +250,8 @@ def node_values(node, refused) -> dict:
               'heads_evaluated': d.counters['evaluated'], 'icp_accepted': stats.accepted,
               'icp_rejected': stats.verified - stats.accepted,
               'loops_published': node.counts['loops_published'],
+              'loops_followed': d.counters['followed'] - d.counters['follow_failed'],
+              'follow_failed': d.counters['follow_failed'],
               'checkpoints': d.counters['checkpoints'],
               'checkpoint_errors': d.counters['checkpoint_errors']}
     # memory by process: the node, and its KISS-ICP and verification children if any

@@ -79,7 +79,7 @@ class DetectorNode(Node):
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
                         ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify',
-                         'loop', 'checkpoint')}
+                         'follow', 'loop', 'checkpoint')}
         self.frame_id, self.cloud_frame = s.frame_id, None
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.loop_pub = self.create_publisher(Float64MultiArray, s.loop_topic, reliable)
@@ -213,8 +213,9 @@ class DetectorNode(Node):
         self.latency['search'].add(1e3 * (time.perf_counter() - start))
         for stage in ('heads', 'verify'):
             self.latency[stage].add(result.timings_ms.get(stage, 0.0))
-        if 'checkpoint' in result.timings_ms:  # in the search's time too
-            self.latency['checkpoint'].add(result.timings_ms['checkpoint'])
+        for stage in ('follow', 'checkpoint'):  # only when it ran (in the search's time too)
+            if stage in result.timings_ms:
+                self.latency[stage].add(result.timings_ms[stage])
         estimate = result.odometry
         loop = result.loop
         if loop is None:

@@ -7,7 +7,9 @@ Three stages, so a node can keep scan intake and odometry off the loop search:
   descriptor (fast, every scan);
 - ``track(embedded)``: odometry (and its covariance), then the scan's entry in the feature
   cache; every scan, in order;
-- ``search(tracked)``: the Mahalanobis gate over the feature cache, the global-descriptor
+- ``search(tracked)``: first the last verified loop followed to this scan with the odometry
+  (``tracking``: the heads on one predicted keyframe, the finest ICP stage); when there is
+  none or it fails, the Mahalanobis gate over the feature cache, the global-descriptor
   shortlist of the gated candidates (``descriptor_top_k``), the delta and correlation heads
   on those in batches, the ranking (best overlap or
   CovNearestOfTopK), yaw-seeded ICP on the best candidates. Returns a ``SearchResult``
@@ -17,9 +19,6 @@ Three stages, so a node can keep scan intake and odometry off the loop search:
 ``process(points, stamp)`` runs all three. Offline evaluation uses the same object.
 """
 
-from datetime import datetime
-import logging
-from pathlib import Path
 import threading
 import time
 from typing import Literal
@@ -27,23 +26,22 @@ from typing import Literal
 import numpy as np
 from overlapnet_ros.core.detection import heap
 from overlapnet_ros.core.detection.admission import StampGuard
-from overlapnet_ros.core.detection.checkpoints import (CheckpointError, CheckpointStore,
-                                                       model_fingerprint)
+from overlapnet_ros.core.detection.checkpoints import model_fingerprint
 from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
 from overlapnet_ros.core.detection.heads import Heads
-from overlapnet_ros.core.detection.loops import verify_ranked
+from overlapnet_ros.core.detection.loops import LoopSearch, verify_ranked
 from overlapnet_ros.core.detection.odometry import get_odometry, OdometryConfig
 from overlapnet_ros.core.detection.odometry.estimate import OdometryRejected
+from overlapnet_ros.core.detection.persistence import DetectorPersistence
 from overlapnet_ros.core.detection.scan_store import ScanStore
 from overlapnet_ros.core.detection.scans import EmbeddedScan, SearchResult, TrackedScan
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
 from overlapnet_ros.core.detection.threads import limit_blas
+from overlapnet_ros.core.detection.tracking import LoopTracker, LoopTrackingConfig
 from overlapnet_ros.core.detection.verification import make_verifier, VerificationConfig
 from overlapnet_ros.core.images.projection import ProjectionConfig
 from pydantic import BaseModel, ConfigDict, Field
 import torch
-
-LOG = logging.getLogger(__name__)
 
 
 class DetectorConfig(BaseModel):
@@ -79,9 +77,10 @@ class DetectorConfig(BaseModel):
     cache: FeatureCacheConfig = FeatureCacheConfig()
     selector: SelectorConfig = SelectorConfig()
     verification: VerificationConfig = VerificationConfig()
+    tracking: LoopTrackingConfig = LoopTrackingConfig()
 
 
-class LoopDetector:
+class LoopDetector(DetectorPersistence):
     """The pipeline with its state: odometry, feature cache, stored scans for ICP, counters."""
 
     def __init__(self, config: DetectorConfig | None = None, model=None):
@@ -105,6 +104,7 @@ class LoopDetector:
         self.odometry = get_odometry(c.odometry)
         self.selector = CandidateSelector(c.selector)
         self.verifier = make_verifier(c.verification)
+        self.tracker = LoopTracker(c.tracking)
         shape = (128, model.config.feature_width)
         self.cache = FeatureCache(shape, c.cache, model.config.descriptor_dim)
         self.scans = ScanStore()
@@ -114,7 +114,8 @@ class LoopDetector:
         self._trimmer = heap.Trimmer(c.heap_trim_period_s or float('inf'))
         self.counters = {'tracked': 0, 'scans': 0, 'no_odometry': 0, 'odometry_rejected': 0,
                          'odometry_resets': 0, 'checkpoints': 0, 'checkpoint_errors': 0,
-                         'gated': 0, 'evaluated': 0, 'loops': 0, 'rejected': 0}
+                         'gated': 0, 'evaluated': 0, 'loops': 0, 'rejected': 0,
+                         'followed': 0, 'follow_failed': 0}
         self._lock = threading.Lock()  # the cache and stored clouds: tracker vs search
 
     @property
@@ -173,14 +174,64 @@ class LoopDetector:
         return TrackedScan(scan, estimate, pose, cov, odometry_ms)
 
     def search(self, scan: EmbeddedScan | TrackedScan) -> SearchResult:
-        """Gate, heads, ranking and ICP for one scan (``track`` first if not yet tracked)."""
-        c = self.config
+        """
+        Search one scan for a loop (``track`` first if not yet tracked).
+
+        The last verified loop followed to this scan first (``tracking``); when there is
+        none or it fails, the gate, the shortlist, the heads, the ranking and ICP.
+        """
         tracked = scan if isinstance(scan, TrackedScan) else self.track(scan)
         scan = tracked.scan
         result = SearchResult(scan.index, scan.stamp, odometry=tracked.odometry)
         result.timings_ms.update(embed=scan.embed_ms, odometry=tracked.odometry_ms)
         if tracked.rejected:  # not in the cache: nothing to search with
             return result
+        if tracked.odometry is not None and tracked.odometry.reset:
+            self.tracker.forget()
+        found = self._follow(tracked, result)
+        if found is None or found.loop is None:
+            tried = [] if found is None else found.verifications
+            found = self._search_all(tracked, result)
+            found.verifications[:0] = tried
+        result.loop, result.match_index = found.loop, found.match_index
+        result.verifications = found.verifications
+        if found.loop is not None:
+            self.tracker.accept(scan.index, tracked.pose, self.session_pose(found.match_index),
+                                found.loop.pose, self.cache.session)
+        self._count(result)
+        checkpoint_ms = self._maybe_checkpoint()
+        if checkpoint_ms is not None:
+            result.timings_ms['checkpoint'] = checkpoint_ms
+        return result
+
+    def _follow(self, tracked: TrackedScan, result: SearchResult) -> LoopSearch | None:
+        """Try the keyframe the last loop predicts (``tracking``); None: nothing to follow."""
+        scan, tock = tracked.scan, time.perf_counter()
+        with self._lock:
+            followed = self.tracker.predict(self.cache, scan.index, tracked.pose,
+                                            self.selector.config.exclude_recent)
+            if followed is None:
+                return None
+            encoded = self.cache.encoded(np.array([followed.row]))
+        overlaps, yaws = self.heads.match(scan.feature, self.cache.codec.decode(encoded))
+        found = verify_ranked(
+            self.selector.rank(overlaps), [followed.scan_index], [followed.stamp], overlaps,
+            yaws, scan.stamp,
+            lambda match, yaw: self.verifier.verify(
+                scan.points, self._cloud(match), yaw, initial_guess=followed.guess,
+                query_key=(scan.index, scan.stamp), refine=True), 1)
+        result.n_evaluated += 1
+        result.followed = found.loop is not None
+        result.timings_ms['follow'] = 1e3 * (time.perf_counter() - tock)
+        self.counters['followed'] += 1
+        if found.loop is None:
+            self.counters['follow_failed'] += 1
+            self.tracker.forget()
+        return found
+
+    def _search_all(self, tracked: TrackedScan, result: SearchResult) -> LoopSearch:
+        """Run the full search: gate, descriptor shortlist, heads in batches, ranking, ICP."""
+        c, scan = self.config, tracked.scan
         tock = time.perf_counter()
         with self._lock:  # rows shift when the tracker appends: read them together
             gate = self.selector.gate(self.cache, scan.index, tracked.pose, tracked.cov)
@@ -198,27 +249,20 @@ class LoopDetector:
                      for batch in batches]
             overlaps = np.concatenate([p[0] for p in parts])
             yaws = np.concatenate([p[1] for p in parts])
-        result.n_evaluated = len(overlaps)
+        result.n_evaluated += len(overlaps)
         tick = time.perf_counter()
         result.timings_ms['heads'] = 1e3 * (tick - tock)
         if c.keep_scores:
             result.candidate_indices, result.overlaps = indices, overlaps
             result.yaws_deg, result.mahalanobis = yaws, distances
-
         found = verify_ranked(
             self.selector.rank(overlaps, distances), indices, stamps, overlaps, yaws,
             scan.stamp,
             lambda match, yaw: self.verifier.verify(scan.points, self._cloud(match), yaw,
                                                     query_key=(scan.index, scan.stamp)),
             c.verify_top)
-        result.loop, result.match_index = found.loop, found.match_index
-        result.verifications = found.verifications
         result.timings_ms['verify'] = 1e3 * (time.perf_counter() - tick)
-        self._count(result)
-        checkpoint_ms = self._maybe_checkpoint()
-        if checkpoint_ms is not None:
-            result.timings_ms['checkpoint'] = checkpoint_ms
-        return result
+        return found
 
     def _cloud(self, scan_index: int) -> np.ndarray:
         """Return a stored cloud; empty when the cache dropped it since the gate."""
@@ -262,59 +306,3 @@ class LoopDetector:
         self.counters['evaluated'] += result.n_evaluated
         self.counters['loops'] += result.loop is not None
         self.counters['rejected'] += sum(not v.accepted for _, v in result.verifications)
-
-    def _restore(self, shape, fingerprint: str):
-        """Resume from persistence_dir's last checkpoint, or refuse it and start beside it."""
-        self.fingerprint, self.store, self.restored = fingerprint, None, None
-        self._checkpointed = (0, time.monotonic())  # scans searched, when
-        self.persistence_message = None
-        if not self.config.persistence_dir:
-            return
-        self.store = CheckpointStore(self.config.persistence_dir)
-        try:
-            self.restored = self.store.read(self.config.cache, fingerprint, shape,
-                                            self.verifier.prepare_scan)
-        except CheckpointError as error:
-            # never overwrite what could not be read: a fresh root beside it
-            fresh = f'{self.store.root}-fresh-{datetime.now():%Y%m%dT%H%M%S}'
-            self.store = CheckpointStore(fresh)
-            self.persistence_message = f'refused {error}; starting a fresh cache in {fresh}'
-            LOG.warning(self.persistence_message)
-        if self.restored is not None:
-            self.cache, self.scans = self.restored.cache, self.restored.scans
-            self.persistence_message = (f'restored {len(self.cache)} cached scans from '
-                                        f'{self.restored.folder}')
-            LOG.info(self.persistence_message)
-
-    def _maybe_checkpoint(self) -> float | None:
-        """Checkpoint when one is due; returns its time (ms), None when none was written."""
-        c = self.config
-        if self.store is None:
-            return None
-        done, when = self._checkpointed
-        new = self.counters['scans'] - done
-        due = ((c.checkpoint_every_scans and new >= c.checkpoint_every_scans)
-               or (c.checkpoint_every_s and new and
-                   time.monotonic() - when >= c.checkpoint_every_s))
-        if not due:
-            return None
-        start = time.perf_counter()
-        try:
-            self.save()
-        except OSError as error:  # a full or read-only disk: keep searching, retry a period on
-            self._checkpointed = (self.counters['scans'], time.monotonic())
-            self.counters['checkpoint_errors'] += 1
-            LOG.error(f'checkpoint #{self.counters["checkpoint_errors"]} into '
-                      f'{self.store.root} failed ({error}); the last complete one stays')
-            return None
-        return 1e3 * (time.perf_counter() - start)
-
-    def save(self, directory=None) -> Path | None:
-        """Checkpoint the cache and stored scans atomically (into directory or the store)."""
-        store = CheckpointStore(directory) if directory is not None else self.store
-        if store is None:
-            return None
-        folder = store.write(self.cache, self.scans, self.fingerprint, self._lock)
-        self._checkpointed = (self.counters['scans'], time.monotonic())
-        self.counters['checkpoints'] += 1
-        return folder

@@ -59,6 +59,7 @@ class SearchResult:
     n_gated / n_evaluated: candidates past the gate and scored by the heads. When
     ``keep_scores``: candidate scan indices, overlaps, yaws and Mahalanobis distances.
     verifications: ICP outcomes tried, best candidate first. timings_ms: per stage.
+    followed: the loop came from following the last one (``tracking``), not a full search.
     """
 
     index: int
@@ -74,3 +75,4 @@ class SearchResult:
     match_index: int | None = None
     verifications: list = field(default_factory=list)
     timings_ms: dict = field(default_factory=dict)
+    followed: bool = False

@@ -1,0 +1,170 @@
+"""
+Loop tracking: a verified loop followed to the next scans of a revisit with the odometry.
+
+The prediction on a synthetic drive out and back with a drifted odometry (it must undo the
+drift exactly), then the detector on the real KITTI revisit of test_detector_topic_odometry:
+the scans after the first loop are followed (one head evaluation, the finest ICP stage),
+their loops true and equal to the full search's; a followed candidate that fails gives the
+scan the full search.
+"""
+
+import numpy as np
+from overlapnet_ros.core.detection.detector import DetectorConfig, LoopDetector
+from overlapnet_ros.core.detection.feature_cache import FeatureCache, FeatureCacheConfig
+from overlapnet_ros.core.detection.odometry import OdometryConfig, TopicOdometryConfig
+from overlapnet_ros.core.detection.selector import SelectorConfig
+from overlapnet_ros.core.detection.tracking import LoopTracker, LoopTrackingConfig
+from overlapnet_ros.core.detection.verification import yaw_pose
+from overlapnet_ros.core.geometry.poses import pose_error, relative_pose
+from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
+from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
+from overlapnet_ros.data.kitti import KittiSequence
+import pytest
+import torch
+
+COV = np.diag([0.1, 0.1, 0.1, 0.01, 0.01, 0.01]) ** 2
+
+
+def _pose(x, y, yaw_deg):
+    pose = yaw_pose(yaw_deg)
+    pose[:2, 3] = x, y
+    return pose
+
+
+@pytest.fixture
+def drive():
+    """50 scans out along +x (1 m apart), then back 3.5 m to the side, odometry drifted."""
+    cache = FeatureCache((128, 8), FeatureCacheConfig(keyframe_distance_m=0,
+                                                      keyframe_angle_deg=0))
+    for k in range(50):
+        cache.append(0.1 * k, torch.zeros(128, 8), _pose(k, 0, 0), COV, scan_index=k)
+    truth = {50 + k: _pose(49.2 - k, 3.5, 180) for k in range(50)}  # the way back
+    drift = _pose(0.8, -0.5, 3.0)  # what the odometry got wrong by then
+    odometry = {i: drift @ pose for i, pose in truth.items()}
+    return cache, truth, odometry
+
+
+def test_the_prediction_undoes_the_odometry_drift(drive):
+    cache, truth, odometry = drive
+    tracker = LoopTracker()
+    # query 60 closed a loop with scan 39: its verified pose in 39's frame is the true one
+    tracker.accept(60, odometry[60], cache.poses[39], relative_pose(cache.poses[39], truth[60]),
+                   cache.session)
+    for query in (61, 70, 90):
+        followed = tracker.predict(cache, query, odometry[query], exclude_recent=5)
+        offsets = np.linalg.norm(cache.poses[:, :3, 3] - truth[query][:3, 3], axis=1)
+        nearest = int(np.argmin(offsets))
+        assert followed.scan_index == nearest
+        expected = relative_pose(cache.poses[nearest], truth[query])
+        np.testing.assert_allclose(followed.guess, expected, atol=1e-9)
+        assert followed.offset_m == pytest.approx(np.hypot(0.2, 3.5))
+
+
+def test_nothing_is_followed_past_its_limits(drive):
+    cache, truth, odometry = drive
+    tracker = LoopTracker(LoopTrackingConfig(max_gap_scans=30, max_offset_m=5.0))
+    assert tracker.predict(cache, 61, odometry[61], exclude_recent=5) is None  # no loop yet
+    tracker.accept(60, odometry[60], cache.poses[39], relative_pose(cache.poses[39], truth[60]),
+                   cache.session)
+    assert tracker.predict(cache, 90, odometry[90], 5) is not None
+    assert tracker.predict(cache, 91, odometry[91], 5) is None  # 31 scans after the loop
+    # only scans more than exclude_recent before the query are candidates: here 0..20,
+    # the nearest of them (20) 28 m from the predicted position
+    assert tracker.predict(cache, 61, odometry[61], exclude_recent=40) is None
+    far = LoopTracker(LoopTrackingConfig(max_offset_m=100.0))
+    far.accept(60, odometry[60], cache.poses[39], relative_pose(cache.poses[39], truth[60]),
+               cache.session)
+    assert far.predict(cache, 61, odometry[61], exclude_recent=40).scan_index == 20
+    assert far.predict(cache, 61, odometry[61], exclude_recent=61) is None
+    # a query the old drive never passed near
+    assert tracker.predict(cache, 62, odometry[62] @ _pose(0, -9, 0), 5) is None
+    cache.session += 1  # the odometry reset: another frame
+    assert tracker.predict(cache, 61, odometry[61], 5) is None
+    cache.session -= 1
+    tracker.forget()
+    assert tracker.predict(cache, 61, odometry[61], 5) is None
+    off = LoopTracker(LoopTrackingConfig(enabled=False))
+    off.accept(60, odometry[60], cache.poses[39], relative_pose(cache.poses[39], truth[60]),
+               cache.session)
+    assert off.predict(cache, 61, odometry[61], 5) is None
+
+
+# KITTI 00: the even scans out, the odd ones back (test_detector_topic_odometry), with the
+# odometry from the turn (scan 8) on drifted by 1 m and 2 degrees
+ORDER = [0, 2, 4, 6, 8, 9, 7, 5, 3, 1]
+DRIFT = _pose(0.3, 1.0, 2.0)
+T0 = 1700000000.0
+
+
+@pytest.fixture(scope='module')
+def kitti_run(kitti_dir):
+    if not default_weights_path().is_file():
+        pytest.skip(f'default model not trained yet ({default_weights_path()} missing)')
+    kitti = KittiSequence(kitti_dir)
+    model = load_checkpoint(default_weights_path())
+    poses = [kitti.poses[s] if k < 4 else DRIFT @ kitti.poses[s] for k, s in enumerate(ORDER)]
+    stamps = T0 + 0.1 * np.arange(len(ORDER))
+    return kitti, model, poses, stamps
+
+
+def _detector(model, tracking: bool) -> LoopDetector:
+    return LoopDetector(DetectorConfig(
+        threads=1, odometry=OdometryConfig(source='topic',
+                                           topic=TopicOdometryConfig(covariance='drift')),
+        selector=SelectorConfig(exclude_recent=3), tracking=LoopTrackingConfig(enabled=tracking)),
+        model=model)
+
+
+def _run(detector, kitti_run, spoil=None) -> dict:
+    """Search the drive; returns {query scan: SearchResult} of the scans with a loop."""
+    kitti, _, poses, stamps = kitti_run
+    for pose, stamp in zip(poses, stamps):
+        assert detector.odometry.add_message(stamp, pose, COV)
+    found = {}
+    for k, (scan, stamp) in enumerate(zip(ORDER, stamps)):
+        result = detector.search(detector.embed(kitti[scan], stamp))
+        if result.loop is None:
+            continue
+        query, match = scan, ORDER[result.match_index]
+        overlap, _ = overlap_and_yaw(kitti[query], kitti.poses[query], kitti[match],
+                                     kitti.poses[match])
+        shift, angle = pose_error(result.loop.pose,
+                                  relative_pose(kitti.poses[match], kitti.poses[query]))
+        assert overlap > 0.3 and shift < 0.3 and angle < 2.0, (query, match, shift, angle)
+        found[query] = result
+        if spoil is not None and len(found) == 1:  # the first loop's pose, 90 degrees off
+            detector.tracker.accept(k, poses[k], poses[result.match_index],
+                                    result.loop.pose @ yaw_pose(90.0), detector.cache.session)
+    return found
+
+
+def test_a_real_revisit_is_followed_after_its_first_loop(kitti_run):
+    model = kitti_run[1]
+    followed = _run(_detector(model, True), kitti_run)
+    full = _run(_detector(model, False), kitti_run)
+    print(f'\nfollowed: {[(q, r.followed, r.n_evaluated) for q, r in followed.items()]}; '
+          f'full search: {[(q, r.n_evaluated) for q, r in full.items()]}')
+    first, *rest = followed
+    assert not followed[first].followed and len(rest) >= 2
+    # scan 9's nearest candidate (scan 2; 4 and 6 are too recent) is 5.3 m away, beyond
+    # max_offset_m: the full search
+    assert [q for q in rest if not followed[q].followed] == [9]
+    assert all(followed[q].n_evaluated == 1 for q in rest if q != 9)
+    assert sum(r.n_evaluated for r in followed.values()) < sum(r.n_evaluated
+                                                               for r in full.values())
+    same = [q for q in followed if q in full
+            and followed[q].match_index == full[q].match_index]
+    assert len(same) >= 2
+    for q in same:  # the finest stage from the prediction: the full search's pose
+        shift, angle = pose_error(followed[q].loop.pose, full[q].loop.pose)
+        assert shift < 0.05 and angle < 0.5, (q, shift, angle)
+
+
+def test_a_failed_follow_gives_the_scan_the_full_search(kitti_run):
+    detector = _detector(kitti_run[1], True)
+    found = _run(detector, kitti_run, spoil=True)
+    first, second, *_ = found
+    assert detector.counters['follow_failed'] == 1
+    assert not found[second].followed  # found by the full search after the failed follow
+    tried = found[second].verifications
+    assert len(tried) >= 2 and not tried[0][1].accepted and tried[-1][1].accepted
