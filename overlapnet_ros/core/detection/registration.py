@@ -8,12 +8,15 @@ verification of each of its candidates. First an x-y translation search at the s
 where ICP from a zero translation slides too slowly; then per stage either kiss-icp
 (point-to-point, Geman-McClure kernel, voxel-hash map) or small_gicp (VGICP over Gaussian
 voxels). Each returns the (4, 4) pose of the source (the stored candidate) in the target's
-(the live query's) frame.
+(the live query's) frame. A followed loop's close guess needs the finest stage alone:
+``small_gicp_refine`` turns it round (the query's sparse points to the candidate's Gaussian
+voxels), which spares the query's 10-neighbour covariances and voxel map.
 """
 
 import os
 
 import numpy as np
+from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.images.projection import squared_norms
 
 
@@ -152,9 +155,9 @@ def kiss_icp_stages(registration, source, target: QueryMap, guess, config,
     return pose
 
 
-def small_gicp_stages(source, target: QueryMap, guess, config, fine_only: bool = False):
+def small_gicp_stages(source, target: QueryMap, guess, config):
     """
-    Run the stages with small_gicp's VGICP (``fine_only``: the finest alone).
+    Run the stages with small_gicp's VGICP.
 
     The target's point covariances (10 neighbours) go into Gaussian voxels of each
     stage's size; the source's points are taken at 1.5 x the finest stage voxel.
@@ -164,11 +167,35 @@ def small_gicp_stages(source, target: QueryMap, guess, config, fine_only: bool =
         source, downsampling_resolution=1.5 * config.stage_voxels_m[-1],
         num_threads=target.threads)
     pose = guess
-    for voxel in config.stage_voxels_m[-1:] if fine_only else config.stage_voxels_m:
+    for voxel in config.stage_voxels_m:
         pose = small_gicp.align(target.gaussian_map(voxel), source_cloud,
                                 init_T_target_source=pose, num_threads=target.threads,
                                 max_iterations=config.gicp_max_iterations).T_target_source
     return pose
+
+
+def small_gicp_refine(candidate, query: QueryMap, guess, config):
+    """
+    Run the finest VGICP stage from a close guess, the query moving onto the candidate.
+
+    The query's points at 1.5 x the finest voxel (with covariances) against a Gaussian voxel
+    map of the stored candidate's points: on the 44 true pairs of the verification
+    benchmark's seed-3 set, from 0.1 m / 0.5 deg off, 26 vs 40 ms for the candidate moving
+    onto the query, error p50 6 vs 3 mm (max 15 vs 9 mm). Returns, as the stages do, the
+    candidate's pose in the query's frame.
+    """
+    import small_gicp
+    voxel, threads = config.stage_voxels_m[-1], query.threads
+    moving, _ = small_gicp.preprocess_points(query.points, downsampling_resolution=1.5 * voxel,
+                                             num_threads=threads)
+    fixed = small_gicp.PointCloud(np.ascontiguousarray(candidate[:, :3], dtype=np.float64))
+    small_gicp.estimate_covariances(fixed, small_gicp.KdTree(fixed, num_threads=threads),
+                                    num_neighbors=10, num_threads=threads)
+    voxel_map = small_gicp.GaussianVoxelMap(voxel)
+    voxel_map.insert(fixed)
+    result = small_gicp.align(voxel_map, moving, init_T_target_source=lie.inverse(guess),
+                              num_threads=threads, max_iterations=config.gicp_max_iterations)
+    return lie.inverse(result.T_target_source)
 
 
 def cores() -> int:

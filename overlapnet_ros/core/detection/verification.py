@@ -18,8 +18,8 @@ from typing import Literal
 
 import numpy as np
 from overlapnet_ros.core.detection.registration import (kiss_icp_stages, QueryMap,
-                                                        small_gicp_stages, translation_search,
-                                                        within_range)
+                                                        small_gicp_refine, small_gicp_stages,
+                                                        translation_search, within_range)
 from overlapnet_ros.core.detection.remote import Remote
 from overlapnet_ros.core.geometry import lie
 from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
@@ -183,9 +183,12 @@ class Verifier:
                                 'too_few_points', start)
         # The stored candidate moves onto the live query: candidate in the query's frame.
         moving = lie.inverse(guess)
-        if c.translation_search_m > 0 and not refine:
-            moving = translation_search(candidate, query, moving, c)
-        moving = self._icp(candidate, query, moving, refine)
+        if refine:
+            moving = self._refine(candidate, query, moving)
+        else:
+            if c.translation_search_m > 0:
+                moving = translation_search(candidate, query, moving, c)
+            moving = self._icp(candidate, query, moving)
         return self._score(candidate, query, moving, start)
 
     def _query_map(self, query_points, query_key) -> QueryMap:
@@ -196,12 +199,18 @@ class Verifier:
             self._query = (query_key, QueryMap(query_points, self.config))
         return self._query[1]
 
-    def _icp(self, source, target, guess, fine_only: bool = False):
+    def _icp(self, source, target, guess):
         """Register ``source`` points to ``target``, coarse to fine: (4, 4)."""
         if self.config.backend == 'small_gicp':
-            return small_gicp_stages(source, target, guess, self.config, fine_only)
+            return small_gicp_stages(source, target, guess, self.config)
+        return kiss_icp_stages(self._registration, source, target, guess, self.config)
+
+    def _refine(self, source, target, guess):
+        """Polish a close guess (``refine``): the finest stage alone, (4, 4) as ``_icp``."""
+        if self.config.backend == 'small_gicp':
+            return small_gicp_refine(source, target, guess, self.config)
         return kiss_icp_stages(self._registration, source, target, guess, self.config,
-                               fine_only)
+                               fine_only=True)
 
     def _score(self, source, target, moving, start):
         """Fitness, RMSE and covariance of ``moving`` (source in the target's frame)."""
