@@ -83,6 +83,15 @@ def test_nothing_is_followed_past_its_limits(drive):
     cache.session -= 1
     tracker.forget()
     assert tracker.predict(cache, 61, odometry[61], 5) is None
+    # a loop without an odometry pose (odometry_source none, another session's match)
+    # replaces the one followed so far
+    tracker.accept(60, odometry[60], cache.poses[39], relative_pose(cache.poses[39], truth[60]),
+                   cache.session)
+    assert tracker.predict(cache, 61, odometry[61], 5) is not None
+    tracker.accept(60, odometry[60], None, relative_pose(cache.poses[39], truth[60]),
+                   cache.session)
+    assert tracker.predict(cache, 61, odometry[61], 5) is None
+    assert tracker.predict(cache, 61, None, 5) is None
     off = LoopTracker(LoopTrackingConfig(enabled=False))
     off.accept(60, odometry[60], cache.poses[39], relative_pose(cache.poses[39], truth[60]),
                cache.session)
