@@ -38,7 +38,7 @@ def test_following_loops_saves_search_time_at_the_same_loops():
     revisits, _, _ = true_loop_queries(sequence, 100, 10.0)
     arms = {'on': LoopDetector(_config(True), model=model),
             'off': LoopDetector(_config(False), model=model)}
-    rows = {name: [] for name in arms}  # (scan, match, followed, search ms) of each loop
+    rows = {name: [] for name in arms}  # (scan, match, search ms, pose) of each loop
     search_ms = dict.fromkeys(arms, 0.0)
     for index in range(len(sequence)):
         points, stamp = sequence[index], float(sequence.timestamps[index])
@@ -50,19 +50,18 @@ def test_following_loops_saves_search_time_at_the_same_loops():
             elapsed = 1e3 * (time.perf_counter() - tick)
             search_ms[name] += elapsed
             if result.loop is not None:
-                rows[name].append((index, result.match_index, result.followed, elapsed,
-                                   result.loop.pose))
+                rows[name].append((index, result.match_index, elapsed, result.loop.pose))
     loops = {}
     for name, detector in arms.items():
         true, errors = set(), []
-        for query, match, _, _, pose in rows[name]:
+        for query, match, _, pose in rows[name]:
             overlap = overlap_and_yaw(sequence[query], sequence.poses[query], sequence[match],
                                       sequence.poses[match])[0]
             if overlap > 0.3:
                 true.add(query)
                 truth = relative_pose(sequence.poses[match], sequence.poses[query])
                 errors.append(pose_error(pose, truth)[0])
-        times = np.array([row[3] for row in rows[name]])
+        times = np.array([row[2] for row in rows[name]])
         c = detector.counters
         recall = len(true & revisits) / len(revisits)
         print(f'\ntracking {name}: {len(rows[name])} loops, {len(true)} true, recall '

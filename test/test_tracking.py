@@ -20,9 +20,8 @@ from overlapnet_ros.core.images.ground_truth import overlap_and_yaw
 from overlapnet_ros.core.network.checkpoint import default_weights_path, load_checkpoint
 from overlapnet_ros.data.kitti import KittiSequence
 import pytest
+from test_detector_topic_odometry import CONSTANT_COV as COV, ORDER, T0
 import torch
-
-COV = np.diag([0.1, 0.1, 0.1, 0.01, 0.01, 0.01]) ** 2
 
 
 def _pose(x, y, yaw_deg):
@@ -98,11 +97,9 @@ def test_nothing_is_followed_past_its_limits(drive):
     assert off.predict(cache, 61, odometry[61], 5) is None
 
 
-# KITTI 00: the even scans out, the odd ones back (test_detector_topic_odometry), with the
-# odometry from the turn (scan 8) on drifted by 1 m and 2 degrees
-ORDER = [0, 2, 4, 6, 8, 9, 7, 5, 3, 1]
+# KITTI 00: the even scans out, the odd ones back (test_detector_topic_odometry's ORDER),
+# with the odometry from the turn (scan 8) on drifted by 1 m and 2 degrees
 DRIFT = _pose(0.3, 1.0, 2.0)
-T0 = 1700000000.0
 
 
 @pytest.fixture(scope='module')

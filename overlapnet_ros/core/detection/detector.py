@@ -186,8 +186,6 @@ class LoopDetector(DetectorPersistence):
         result.timings_ms.update(embed=scan.embed_ms, odometry=tracked.odometry_ms)
         if tracked.rejected:  # not in the cache: nothing to search with
             return result
-        if tracked.odometry is not None and tracked.odometry.reset:
-            self.tracker.forget()
         found = self._follow(tracked, result)
         if found is None or found.loop is None:
             tried = [] if found is None else found.verifications

@@ -70,7 +70,12 @@ class LoopTracker:
         self._last = (int(query_index), int(session), correction)
 
     def forget(self):
-        """Stop following (the followed candidate failed, or the odometry reset)."""
+        """
+        Stop following (the followed candidate failed); an odometry reset needs none.
+
+        A reset starts a new cache session (``LoopDetector.track``), which ``predict``
+        already refuses, even when the search skipped the scan that reset.
+        """
         self._last = None
 
     def predict(self, cache, query_index: int, query_pose, exclude_recent: int
