@@ -1,6 +1,9 @@
 """
 numpy's BLAS on one thread in the detector, the pose graph and their worker processes.
 
+Worker processes also start with OpenMP's idle threads waiting passively, unless the user's
+environment says otherwise; the parent's environment is left as it was.
+
 Its idle threads spin after each product and took the cores from the registration (see
 ``core.detection.threads``). The machine's own default (one thread per core) is forced to
 two here with OPENBLAS_NUM_THREADS, so that each limit is seen on a one-core machine too.
@@ -20,6 +23,10 @@ class BlasProbe:
     def threads(self) -> list[int]:
         """Return the thread count of each BLAS library in the worker."""
         return blas_threads()
+
+    def environment(self, key: str) -> str | None:
+        """Return the worker's environment variable ``key``."""
+        return os.environ.get(key)
 
 
 def _run(code: str) -> list[str]:
@@ -62,5 +69,21 @@ def test_a_worker_process_runs_blas_on_one_thread(monkeypatch):
     worker = Remote('test_threads:BlasProbe', name='probe')
     try:
         assert set(worker.call('threads')) == {1}
+    finally:
+        worker.close()
+
+
+def test_a_worker_process_starts_with_passive_openmp_threads(monkeypatch):
+    monkeypatch.delenv('OMP_WAIT_POLICY', raising=False)
+    worker = Remote('test_threads:BlasProbe', name='probe')
+    try:
+        assert worker.call('environment', 'OMP_WAIT_POLICY') == 'PASSIVE'
+        assert 'OMP_WAIT_POLICY' not in os.environ  # the parent's own is unchanged
+    finally:
+        worker.close()
+    monkeypatch.setenv('OMP_WAIT_POLICY', 'ACTIVE')  # the user's choice wins
+    worker = Remote('test_threads:BlasProbe', name='probe')
+    try:
+        assert worker.call('environment', 'OMP_WAIT_POLICY') == 'ACTIVE'
     finally:
         worker.close()

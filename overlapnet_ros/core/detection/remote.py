@@ -9,8 +9,9 @@ arguments and errors travel by pickle; an exception in the child is raised in th
 a RuntimeError carrying its message, and the child goes on. Between requests, at most every
 ``trim_period_s``, the child gives its C heap's free pages back (``heap.trim``): KISS-ICP's
 voxel map and the verification's temporaries otherwise keep the memory they once peaked at.
-The child's numpy BLAS runs on one thread (``threads.limit_blas``): its spinning pool would
-compete with the registration's own threads.
+The child's numpy BLAS runs on one thread (``threads.limit_blas``), and its OpenMP threads
+wait passively (``threads.worker_environment``): spinning idle threads would compete with
+the registration's own threads.
 """
 
 import importlib
@@ -68,7 +69,8 @@ class Remote:
         self._connection, child = context.Pipe()
         self._process = context.Process(target=_serve, name=name, daemon=True,
                                         args=(child, factory, args, niceness, trim_period_s))
-        self._process.start()
+        with threads.worker_environment():  # what the spawned interpreter inherits
+            self._process.start()
         child.close()
         if not self._connection.poll(start_timeout_s):
             self.close()
