@@ -144,7 +144,8 @@ def register(subparsers):
     parser.add_argument('--out', default='out/demo', help='output folder (replaced)')
     parser.add_argument('--seed', type=int, default=0, help='simulator seed')
     parser.add_argument('--scans', type=int, help='number of scans (default: the route)')
-    parser.add_argument('--rate', type=float, default=0.5, help='replay rate')
+    parser.add_argument('--rate', type=float, default=1.0,
+                        help="replay rate (1.0: the bag's 10 Hz, in real time)")
     parser.add_argument('--weights', help='checkpoint or shipped model name, e.g. all_cues '
                                           '(default: the shipped geometric model)')
     parser.add_argument('--exclude-recent', type=int, default=100)
