@@ -15,6 +15,7 @@ import sys
 
 from overlapnet_ros.core.detection.remote import Remote
 from overlapnet_ros.core.detection.threads import blas_threads
+import pytest
 
 
 class BlasProbe:
@@ -73,17 +74,15 @@ def test_a_worker_process_runs_blas_on_one_thread(monkeypatch):
         worker.close()
 
 
-def test_a_worker_process_starts_with_passive_openmp_threads(monkeypatch):
-    monkeypatch.delenv('OMP_WAIT_POLICY', raising=False)
+@pytest.mark.parametrize('user, seen', [(None, 'PASSIVE'), ('ACTIVE', 'ACTIVE')])
+def test_a_worker_process_starts_with_passive_openmp_threads(monkeypatch, user, seen):
+    if user is None:
+        monkeypatch.delenv('OMP_WAIT_POLICY', raising=False)
+    else:  # the user's choice wins
+        monkeypatch.setenv('OMP_WAIT_POLICY', user)
     worker = Remote('test_threads:BlasProbe', name='probe')
     try:
-        assert worker.call('environment', 'OMP_WAIT_POLICY') == 'PASSIVE'
-        assert 'OMP_WAIT_POLICY' not in os.environ  # the parent's own is unchanged
-    finally:
-        worker.close()
-    monkeypatch.setenv('OMP_WAIT_POLICY', 'ACTIVE')  # the user's choice wins
-    worker = Remote('test_threads:BlasProbe', name='probe')
-    try:
-        assert worker.call('environment', 'OMP_WAIT_POLICY') == 'ACTIVE'
+        assert worker.call('environment', 'OMP_WAIT_POLICY') == seen
+        assert os.environ.get('OMP_WAIT_POLICY') == user  # the parent's own is unchanged
     finally:
         worker.close()
