@@ -20,8 +20,8 @@ detector:
     # search thread takes tracked scans from a bounded queue and may shed load
     odometry_queue_size: 100             # embedded scans waiting for the odometry
     queue_size: 5                        # tracked scans waiting for the search
-    search_yield_backlog: 30             # the search skips a scan while this many wait for
-                                         # the odometry (0: never)
+    search_yield_backlog: 30             # while this many wait for the odometry, only the
+                                         # followed loop is tried, no full search (0: never)
     drop_policy: drop_oldest             # drop_oldest | drop_newest (counted on /diagnostics)
     odometry_wait_s: 0.5                 # topic source: wait this long for odometry at a scan
     min_points: 100                      # clouds with fewer valid points are skipped

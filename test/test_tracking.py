@@ -5,7 +5,8 @@ The prediction on a synthetic drive out and back with a drifted odometry (it mus
 drift exactly), then the detector on the real KITTI revisit of test_detector_topic_odometry:
 the scans after the first loop are followed (one head evaluation, the finest ICP stage),
 their loops true and equal to the full search's; a followed candidate that fails gives the
-scan the full search.
+scan the full search, unless the node's odometry is behind (``full_search=False``): then a
+scan is given its followed loop alone, or nothing.
 """
 
 import numpy as np
@@ -121,14 +122,23 @@ def _detector(model, tracking: bool) -> LoopDetector:
         model=model)
 
 
-def _run(detector, kitti_run, spoil=None) -> dict:
-    """Search the drive; returns {query scan: SearchResult} of the scans with a loop."""
+def _run(detector, kitti_run, spoil=None, behind=None) -> dict:
+    """
+    Search the drive; returns {query scan: SearchResult} of the scans with a loop.
+
+    behind: a dict, the node's odometry backlog from the first loop on: no full search
+    then; it gets {query scan: SearchResult} of the scans whose full search was skipped.
+    """
     kitti, _, poses, stamps = kitti_run
     for pose, stamp in zip(poses, stamps):
         assert detector.odometry.add_message(stamp, pose, COV)
     found = {}
     for k, (scan, stamp) in enumerate(zip(ORDER, stamps)):
-        result = detector.search(detector.embed(kitti[scan], stamp))
+        full = behind is None or not found
+        result = detector.search(detector.embed(kitti[scan], stamp), full_search=full)
+        assert result.yielded == (not full and result.loop is None)
+        if result.yielded:
+            behind[scan] = result
         if result.loop is None:
             continue
         query, match = scan, ORDER[result.match_index]
@@ -174,3 +184,20 @@ def test_a_failed_follow_gives_the_scan_the_full_search(kitti_run):
     assert not found[second].followed  # found by the full search after the failed follow
     tried = found[second].verifications
     assert len(tried) >= 2 and not tried[0][1].accepted and tried[-1][1].accepted
+
+
+def test_with_the_odometry_behind_only_the_followed_loop_is_tried(kitti_run):
+    model = kitti_run[1]
+    full = _run(_detector(model, True), kitti_run)
+    yielded = {}
+    detector = _detector(model, True)
+    found = _run(detector, kitti_run, behind=yielded)
+    first, *rest = found
+    # after the first loop the followed scans close the same loops as with the full search;
+    # scan 9, which needs the full search (test_a_real_revisit_is_followed_after_its_first_
+    # loop), is given nothing: no gate, no head, no verification
+    assert rest == [q for q in full if q not in (first, 9)] and 9 in yielded
+    assert all(found[q].followed and found[q].n_evaluated == 1 for q in rest)
+    assert yielded[9].n_evaluated == 0 and yielded[9].n_gated == 0
+    assert not yielded[9].verifications
+    assert all(found[q].match_index == full[q].match_index for q in rest)

@@ -47,19 +47,6 @@ def test_items_are_processed_in_submission_order():
     assert worker.stop() == 0 and not worker.alive()
 
 
-def test_skip_drops_items_unprocessed_while_another_stage_is_behind():
-    """The detector's search yields while the odometry has a backlog: skipped, counted."""
-    done, backlog = [], [0]
-    worker = QueueWorker(done.append, queue_size=100, skip=lambda: backlog[0] >= 3)
-    for k in range(10):
-        backlog[0] = k % 5  # 3 and 4 are "behind"
-        assert worker.submit(k)
-        wait_for(worker.idle, what=f'item {k}')
-    assert done == [0, 1, 2, 5, 6, 7]
-    assert (worker.processed, worker.skipped, worker.dropped) == (6, 4, 0)
-    worker.stop()
-
-
 def test_drop_oldest_keeps_the_newest_and_counts_every_drop():
     held = Held()
     worker = QueueWorker(held, queue_size=3, drop_policy='drop_oldest')

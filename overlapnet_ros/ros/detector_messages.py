@@ -236,9 +236,10 @@ def node_values(node, refused) -> dict:
               'scans_dropped_odometry': node.tracker.dropped,
               'odometry_errors': node.tracker.errors,
               'odometry_queue_length': len(node.tracker),
-              'scans_dropped_load': w.dropped + w.skipped,
-              'scans_yielded_to_odometry': w.skipped,  # of those
-              'scans_searched': w.processed,
+              'scans_dropped_load': w.dropped + node.counts['yielded'],
+              'scans_yielded_to_odometry': node.counts['yielded'],  # of those
+              'scans_searched': w.processed - node.counts['yielded'],
+              'scans_follow_only': node.counts['follow_only'],  # of those
               'scans_missed_upstream': node.gaps.missed,
               'search_errors': w.errors, 'queue_length': len(w),
               'queue_size': node.settings.queue_size, 'cache_entries': len(d.cache),

@@ -75,7 +75,8 @@ class DetectorNode(Node):
             (log.info if self.detector.restored else log.warning)(
                 self.detector.persistence_message)
         self.counts = dict.fromkeys(REFUSED + ('received', 'loops_published', 'markers',
-                                               'unpublished_at_shutdown'), 0)
+                                               'unpublished_at_shutdown', 'yielded',
+                                               'follow_only'), 0)
         self.gaps = StampGaps()
         self.latency = {name: LatencyWindow() for name in
                         ('intake', 'search', 'queue_wait', 'odometry', 'heads', 'verify',
@@ -96,10 +97,8 @@ class DetectorNode(Node):
             # Wait for odometry at the scan's stamp, once the stream has started at all.
             ready = self._odometry_covers
         # Two threads: odometry + cache on every scan in order; the search may shed load.
-        # The odometry first: while search_yield_backlog scans wait for it, skip searches.
         self.worker = QueueWorker(self._search, s.queue_size, s.drop_policy,
-                                  on_error=self._on_search_error, name='loop_search',
-                                  skip=lambda: 0 < s.search_yield_backlog <= len(self.tracker))
+                                  on_error=self._on_search_error, name='loop_search')
         self.tracker = QueueWorker(self._track, s.odometry_queue_size, 'thin', ready,
                                    s.odometry_wait_s, self._on_track_error, 'odometry')
         self.create_subscription(PointCloud2, s.cloud_topic, self._on_cloud,
@@ -209,7 +208,12 @@ class DetectorNode(Node):
         """Worker thread: the loop search for one scan, then its messages."""
         start = time.perf_counter()
         self.latency['queue_wait'].add(1e3 * (start - item.received) - item.intake_ms)
-        result = self.detector.search(item.scan)
+        # The odometry first: while search_yield_backlog scans wait for it, only a followed
+        # loop is tried (one head, the finest ICP stage in the niced child), no full search.
+        behind = 0 < self.settings.search_yield_backlog <= len(self.tracker)
+        result = self.detector.search(item.scan, full_search=not behind)
+        if behind:  # a followed loop tried (n_evaluated 1), or nothing done at all
+            self.counts['follow_only' if result.n_evaluated else 'yielded'] += 1
         self.latency['search'].add(1e3 * (time.perf_counter() - start))
         for stage in ('heads', 'verify'):
             self.latency[stage].add(result.timings_ms.get(stage, 0.0))

@@ -89,9 +89,11 @@ class NodeConfig(BaseModel):
         100, ge=1, description='embedded scans waiting for the odometry, which takes every '
         'scan in order (10 s at 10 Hz; past it a scan is dropped and counted)')
     search_yield_backlog: int = Field(
-        30, ge=0, description='when this many scans wait for the odometry, the search skips '
-        'the scan it was given (counted in scans_dropped_load and scans_yielded_to_odometry): '
-        'under overload the odometry gets the CPU, and never a gap; 0: never')
+        30, ge=0, description='when this many scans wait for the odometry, the search tries '
+        'only the loop it follows (one head, the finest ICP stage: scans_follow_only) and '
+        'skips the full search; a scan with none is not searched (scans_dropped_load, '
+        'scans_yielded_to_odometry): under overload the odometry gets the CPU, and never a '
+        'gap; 0: never')
     drop_policy: Literal['drop_oldest', 'drop_newest'] = Field(
         'drop_oldest', description='which scan a full queue drops (counted)')
     odometry_wait_s: float = Field(0.5, ge=0, description='topic source: how long a scan '

@@ -173,12 +173,16 @@ class LoopDetector(DetectorPersistence):
         self._trimmer.maybe()
         return TrackedScan(scan, estimate, pose, cov, odometry_ms)
 
-    def search(self, scan: EmbeddedScan | TrackedScan) -> SearchResult:
+    def search(self, scan: EmbeddedScan | TrackedScan, full_search: bool = True
+               ) -> SearchResult:
         """
         Search one scan for a loop (``track`` first if not yet tracked).
 
         The last verified loop followed to this scan first (``tracking``); when there is
-        none or it fails, the gate, the shortlist, the heads, the ranking and ICP.
+        none or it fails, the gate, the shortlist, the heads, the ranking and ICP. With
+        ``full_search`` False (a node whose odometry is behind) only the followed loop is
+        tried: one head and the finest ICP stage; ``result.yielded`` says the full search
+        was skipped.
         """
         tracked = scan if isinstance(scan, TrackedScan) else self.track(scan)
         scan = tracked.scan
@@ -188,14 +192,18 @@ class LoopDetector(DetectorPersistence):
             return result
         found = self._follow(tracked, result)
         if found is None or found.loop is None:
-            tried = [] if found is None else found.verifications
-            found = self._search_all(tracked, result)
-            found.verifications[:0] = tried
-        result.loop, result.match_index = found.loop, found.match_index
-        result.verifications = found.verifications
-        if found.loop is not None:
-            self.tracker.accept(scan.index, tracked.pose, self.session_pose(found.match_index),
-                                found.loop.pose, self.cache.session)
+            if full_search:
+                tried = [] if found is None else found.verifications
+                found = self._search_all(tracked, result)
+                found.verifications[:0] = tried
+            else:
+                result.yielded = True
+        if found is not None:
+            result.loop, result.match_index = found.loop, found.match_index
+            result.verifications = found.verifications
+        if result.loop is not None:
+            self.tracker.accept(scan.index, tracked.pose, self.session_pose(result.match_index),
+                                result.loop.pose, self.cache.session)
         self._count(result)
         checkpoint_ms = self._maybe_checkpoint()
         if checkpoint_ms is not None:

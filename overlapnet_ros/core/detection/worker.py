@@ -22,27 +22,24 @@ class QueueWorker:
     new one with 'drop_newest', or with 'thin' the waiting item whose loss leaves the
     smallest gap, so that what is lost is spread evenly) and counts it in ``dropped``.
     ``ready(item)``, if given, is polled up to ``wait_s`` before an item is processed.
-    ``skip()``, if given, is asked before each item: True drops it unprocessed, counted in
-    ``skipped`` (another stage needs the CPU more). Exceptions are counted in ``errors``
-    and passed to ``on_error``; the thread keeps going. ``processed`` counts the items that
-    ran without error.
+    Exceptions are counted in ``errors`` and passed to ``on_error``; the thread keeps going.
+    ``processed`` counts the items that ran without error.
     """
 
     def __init__(self, process, queue_size: int, drop_policy: str = 'drop_oldest',
-                 ready=None, wait_s: float = 0.0, on_error=None, name: str = 'queue_worker',
-                 skip=None):
+                 ready=None, wait_s: float = 0.0, on_error=None, name: str = 'queue_worker'):
         if queue_size < 1:
             raise ValueError(f'queue_size must be >= 1, got {queue_size}')
         if drop_policy not in DROP_POLICIES:
             raise ValueError(f"drop_policy must be one of {', '.join(DROP_POLICIES)}, "
                              f'got {drop_policy!r}')
-        self._process, self._ready, self._wait_s, self._skip = process, ready, wait_s, skip
+        self._process, self._ready, self._wait_s = process, ready, wait_s
         self._on_error = on_error or (lambda error: None)
         self._queue, self._size, self._policy = deque(), queue_size, drop_policy
         self._submitted = 0  # a number per item, in order: where 'thin' loses least
         self._condition = threading.Condition()
         self._stopping = self._busy = False
-        self.dropped = self.processed = self.errors = self.skipped = 0
+        self.dropped = self.processed = self.errors = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -105,9 +102,6 @@ class QueueWorker:
                    and time.monotonic() < deadline):
                 time.sleep(0.005)
             try:
-                if self._skip is not None and self._skip():
-                    self.skipped += 1
-                    continue
                 self._process(item)
                 self.processed += 1
             except Exception as error:  # one bad item must not end the thread
