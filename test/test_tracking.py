@@ -2,7 +2,7 @@
 Loop tracking: a verified loop followed to the next scans of a revisit with the odometry.
 
 The prediction on a synthetic drive out and back with a drifted odometry (it must undo the
-drift exactly), then the detector on the real KITTI revisit of test_detector_topic_odometry:
+drift exactly, also from a second session's own odometry frame into the first's), then the detector on the real KITTI revisit of test_detector_topic_odometry:
 the scans after the first loop are followed (one head evaluation, the finest ICP stage),
 their loops true and equal to the full search's; a followed candidate that fails gives the
 scan the full search, unless the node's odometry is behind (``full_search=False``): then a
@@ -60,6 +60,31 @@ def test_the_prediction_undoes_the_odometry_drift(drive):
         assert followed.offset_m == pytest.approx(np.hypot(0.2, 3.5))
 
 
+def test_a_loop_into_an_earlier_session_is_followed_in_its_frame(drive):
+    """A second session (a resumed cache) with its own odometry frame, no link between."""
+    cache, truth, odometry = drive
+    cache.session += 1  # what a load does; the drive's way out is now session 0
+    frame = _pose(-40.0, 25.0, 70.0)  # where the new session's odometry started
+    second = {i: frame @ pose for i, pose in odometry.items()}
+    tracker = LoopTracker()
+    loop = relative_pose(cache.poses[39], truth[60])
+    tracker.accept(60, second[60], cache.poses[39], loop, cache.session, match_session=0)
+    for query in (61, 70, 90):
+        followed = tracker.predict(cache, query, second[query], exclude_recent=5)
+        nearest = int(np.argmin(np.linalg.norm(cache.poses[:, :3, 3] - truth[query][:3, 3],
+                                               axis=1)))
+        assert followed.scan_index == nearest
+        np.testing.assert_allclose(followed.guess, relative_pose(cache.poses[nearest],
+                                                                 truth[query]), atol=1e-9)
+    # session 0's rows only: the match's session is the one searched
+    tracker.accept(60, second[60], cache.poses[39], loop, cache.session, match_session=1)
+    assert tracker.predict(cache, 61, second[61], 5) is None
+    # an odometry reset after the loop (a third session) ends it
+    tracker.accept(60, second[60], cache.poses[39], loop, cache.session, match_session=0)
+    cache.session += 1
+    assert tracker.predict(cache, 61, second[61], 5) is None
+
+
 def test_nothing_is_followed_past_its_limits(drive):
     cache, truth, odometry = drive
     tracker = LoopTracker(LoopTrackingConfig(max_gap_scans=30, max_offset_m=5.0))
@@ -83,8 +108,7 @@ def test_nothing_is_followed_past_its_limits(drive):
     cache.session -= 1
     tracker.forget()
     assert tracker.predict(cache, 61, odometry[61], 5) is None
-    # a loop without an odometry pose (odometry_source none, another session's match)
-    # replaces the one followed so far
+    # a loop without an odometry pose (odometry_source none) replaces the one followed so far
     tracker.accept(60, odometry[60], cache.poses[39], relative_pose(cache.poses[39], truth[60]),
                    cache.session)
     assert tracker.predict(cache, 61, odometry[61], 5) is not None

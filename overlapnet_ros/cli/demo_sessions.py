@@ -108,7 +108,8 @@ def run_sessions(args, weights: Path, out: Path, start: float) -> int:
             'sessions', 'loops_between_sessions', 'loops_added', 'loops_rejected')},
         'detector_runs': [{k: run['diagnostics'].get(k) for k in (
             'scans_received', 'scans_tracked', 'scans_searched', 'scans_dropped_load',
-            'cache_entries', 'loops_published')} for run in result['runs']],
+            'scans_yielded_to_odometry', 'cache_entries', 'loops_published', 'loops_followed',
+            'heads_evaluated', 'loop_ms_p50', 'loop_ms_p95')} for run in result['runs']],
         'exit_codes': result['exit_codes'], 'wall_s': round(time.perf_counter() - start, 1)}
     (out / 'loops.json').write_text(json.dumps(loops, indent=1))
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))

@@ -202,8 +202,9 @@ class LoopDetector(DetectorPersistence):
             result.loop, result.match_index = found.loop, found.match_index
             result.verifications = found.verifications
         if result.loop is not None:
-            self.tracker.accept(scan.index, tracked.pose, self.session_pose(result.match_index),
-                                result.loop.pose, self.cache.session)
+            match_pose, match_session = self._cached_pose(result.match_index)
+            self.tracker.accept(scan.index, tracked.pose, match_pose, result.loop.pose,
+                                self.cache.session, match_session)
         self._count(result)
         checkpoint_ms = self._maybe_checkpoint()
         if checkpoint_ms is not None:
@@ -283,12 +284,17 @@ class LoopDetector(DetectorPersistence):
 
     def session_pose(self, scan_index: int) -> np.ndarray | None:
         """Return the odometry pose (4, 4) of a cached scan of this session, or None."""
+        pose, session = self._cached_pose(scan_index)
+        return pose if session == self.cache.session else None  # else another frame's
+
+    def _cached_pose(self, scan_index: int) -> tuple[np.ndarray | None, int | None]:
+        """Return a cached scan's odometry pose (4, 4) and its session; None, None if none."""
         with self._lock:
             rows = np.flatnonzero(self.cache.scan_indices == scan_index)
-            if not len(rows) or self.cache.sessions[rows[0]] != self.cache.session:
-                return None  # another session's odometry frame
-            pose = self.cache.poses[rows[0]]
-        return pose if np.all(np.isfinite(pose)) else None
+            if not len(rows):
+                return None, None
+            pose, session = self.cache.poses[rows[0]], int(self.cache.sessions[rows[0]])
+        return (pose, session) if np.all(np.isfinite(pose)) else (None, None)
 
     def process(self, points: np.ndarray, stamp: float,
                 point_times: np.ndarray | None = None) -> SearchResult:

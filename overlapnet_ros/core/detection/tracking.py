@@ -13,7 +13,9 @@ followed candidate fails gets the full search, and tracking stops until the next
 
 Odometry drift over ``max_gap_scans`` (a few metres of driving) is centimetres, inside the
 finest stage's basin; a place the old drive did not pass (``max_offset_m`` from every
-keyframe) is left to the full search.
+keyframe) is left to the full search. A loop into an earlier session (a persisted cache,
+``persistence_dir``) is followed the same way: ``C`` then maps this session's odometry
+frame into that session's, and the keyframe is one of that session's.
 """
 
 from dataclasses import dataclass
@@ -54,20 +56,23 @@ class LoopTracker:
 
     def __init__(self, config: LoopTrackingConfig | None = None):
         self.config = config or LoopTrackingConfig()
-        self._last = None  # (query scan index, session, (4, 4) correction C)
+        self._last = None  # (query scan index, its session, the match's, (4, 4) correction C)
 
-    def accept(self, query_index: int, query_pose, match_pose, loop_pose, session: int):
+    def accept(self, query_index: int, query_pose, match_pose, loop_pose, session: int,
+               match_session: int | None = None):
         """
-        Remember a verified loop: query pose P_i', match pose P_m' (odometry, this session).
+        Remember a verified loop: query pose P_i', match pose P_m' (odometry poses).
 
-        loop_pose: (4, 4) the query in the match's frame (``Verification.pose``). A loop
-        without both odometry poses (another session, no odometry) is not followed.
+        loop_pose: (4, 4) the query in the match's frame (``Verification.pose``); session:
+        the query's; match_session: the match's (None: the same), whose odometry frame
+        ``match_pose`` is in. A loop without both odometry poses is not followed.
         """
         if not self.config.enabled or query_pose is None or match_pose is None:
             self.forget()
             return
         correction = np.asarray(match_pose) @ np.asarray(loop_pose) @ lie.inverse(query_pose)
-        self._last = (int(query_index), int(session), correction)
+        self._last = (int(query_index), int(session),
+                      int(session if match_session is None else match_session), correction)
 
     def forget(self):
         """
@@ -84,16 +89,16 @@ class LoopTracker:
         Return the keyframe the last loop predicts for this query, or None.
 
         cache: the FeatureCache (read under the detector's lock); query_pose: (4, 4)
-        odometry pose of the query. Candidates are rows of the current session more than
-        ``exclude_recent`` scans before the query, as for the full search.
+        odometry pose of the query. Candidates are rows of the last match's session more
+        than ``exclude_recent`` scans before the query, as for the full search.
         """
         if self._last is None or query_pose is None:
             return None
-        last_index, session, correction = self._last
+        last_index, session, match_session, correction = self._last
         if session != cache.session or query_index - last_index > self.config.max_gap_scans:
-            return None
+            return None  # an odometry reset since (a new session), or too long ago
         rows = np.flatnonzero((query_index - cache.scan_indices > exclude_recent)
-                              & (cache.sessions == session))
+                              & (cache.sessions == match_session))
         if not len(rows):
             return None
         poses = cache.poses[rows]
