@@ -2,11 +2,12 @@
 Loop tracking: a verified loop followed to the next scans of a revisit with the odometry.
 
 The prediction on a synthetic drive out and back with a drifted odometry (it must undo the
-drift exactly, also from a second session's own odometry frame into the first's), then the detector on the real KITTI revisit of test_detector_topic_odometry:
-the scans after the first loop are followed (one head evaluation, the finest ICP stage),
-their loops true and equal to the full search's; a followed candidate that fails gives the
-scan the full search, unless the node's odometry is behind (``full_search=False``): then a
-scan is given its followed loop alone, or nothing.
+drift exactly, also from a second session's own odometry frame into the first's), then the
+detector on the real KITTI revisit of test_detector_topic_odometry: the scans after the
+first loop are followed (one head evaluation, the finest ICP stage), their loops true and
+equal to the full search's; a followed candidate that fails gives the scan the full search,
+unless the node's odometry is behind (``full_search=False``): then a scan is given its
+followed loop alone, or nothing.
 """
 
 import numpy as np
