@@ -152,7 +152,7 @@ def _run(detector, kitti_run, spoil=None, behind=None) -> dict:
     Search the drive; returns {query scan: SearchResult} of the scans with a loop.
 
     behind: a dict, the node's odometry backlog from the first loop on: no full search
-    then; it gets {query scan: SearchResult} of the scans whose full search was skipped.
+    then; it gets {query scan: SearchResult} of the scans left without a loop so.
     """
     kitti, _, poses, stamps = kitti_run
     for pose, stamp in zip(poses, stamps):
@@ -161,8 +161,7 @@ def _run(detector, kitti_run, spoil=None, behind=None) -> dict:
     for k, (scan, stamp) in enumerate(zip(ORDER, stamps)):
         full = behind is None or not found
         result = detector.search(detector.embed(kitti[scan], stamp), full_search=full)
-        assert result.yielded == (not full and result.loop is None)
-        if result.yielded:
+        if not full and result.loop is None:
             behind[scan] = result
         if result.loop is None:
             continue

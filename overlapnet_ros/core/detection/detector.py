@@ -181,8 +181,7 @@ class LoopDetector(DetectorPersistence):
         The last verified loop followed to this scan first (``tracking``); when there is
         none or it fails, the gate, the shortlist, the heads, the ranking and ICP. With
         ``full_search`` False (a node whose odometry is behind) only the followed loop is
-        tried: one head and the finest ICP stage; ``result.yielded`` says the full search
-        was skipped.
+        tried: one head and the finest ICP stage (``n_evaluated`` 1), or nothing (0).
         """
         tracked = scan if isinstance(scan, TrackedScan) else self.track(scan)
         scan = tracked.scan
@@ -191,13 +190,10 @@ class LoopDetector(DetectorPersistence):
         if tracked.rejected:  # not in the cache: nothing to search with
             return result
         found = self._follow(tracked, result)
-        if found is None or found.loop is None:
-            if full_search:
-                tried = [] if found is None else found.verifications
-                found = self._search_all(tracked, result)
-                found.verifications[:0] = tried
-            else:
-                result.yielded = True
+        if full_search and (found is None or found.loop is None):
+            tried = [] if found is None else found.verifications
+            found = self._search_all(tracked, result)
+            found.verifications[:0] = tried
         if found is not None:
             result.loop, result.match_index = found.loop, found.match_index
             result.verifications = found.verifications

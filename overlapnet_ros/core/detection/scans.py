@@ -60,8 +60,6 @@ class SearchResult:
     ``keep_scores``: candidate scan indices, overlaps, yaws and Mahalanobis distances.
     verifications: ICP outcomes tried, best candidate first. timings_ms: per stage.
     followed: the loop came from following the last one (``tracking``), not a full search.
-    yielded: the full search was skipped (``search(full_search=False)``): the scan got the
-    followed loop's attempt alone (``n_evaluated`` 1) or nothing (0).
     """
 
     index: int
@@ -78,4 +76,3 @@ class SearchResult:
     verifications: list = field(default_factory=list)
     timings_ms: dict = field(default_factory=dict)
     followed: bool = False
-    yielded: bool = False
