@@ -22,7 +22,7 @@ from overlapnet_ros.eval.accuracy import gate_diagnostics, method_entry, method_
 from overlapnet_ros.eval.config import DriftConfig, EvaluationConfig
 from overlapnet_ros.eval.drift import drift_odometry
 from overlapnet_ros.eval.icp import icp_experiment
-from overlapnet_ros.eval.loops import node_loops
+from overlapnet_ros.eval.loops import node_loops, published_ranking
 from overlapnet_ros.eval.ranking import add_prior, rank_baseline, rank_ours, Ranking
 from overlapnet_ros.eval.scoring import ScoringPass, ScoringSelector
 from overlapnet_ros.eval.truth import ground_truth_pairs, PairTruth
@@ -31,8 +31,8 @@ from scipy.stats import chi2
 import yaml
 
 # the two-stage methods: the checkpoints here have a descriptor head (ModelConfig's default)
-METHODS = ('ours_no_prior', 'ours_prior', 'ours_descriptor', 'ours_two_stage', 'scan_context',
-           'm2dp', 'histogram')
+METHODS = ('ours_no_prior', 'ours_prior', 'ours_descriptor', 'ours_two_stage',
+           'ours_no_prior_icp', 'ours_two_stage_icp', 'scan_context', 'm2dp', 'histogram')
 PLOTS = ('pr_curves.png', 'recall_at_n.png', 'overlap_map.png', 'trajectories.png',
          'yaw_error.png', 'icp_error.png')
 LOOP_OVERLAP = 0.3
@@ -354,6 +354,41 @@ def test_node_loops_verify_the_ranked_gated_candidates_until_one_is_accepted():
     assert [c[:2] for c in verify.calls] == [(20, 0), (30, 0), (35, 0)]
 
 
+def test_the_published_loop_is_the_first_accepted_of_the_best_verify_top():
+    """Without a prior the node publishes at most one loop: the ranking, then its ICP."""
+    n = 40
+    stamps = 0.5 * np.arange(n)
+    cand = np.array([0, 1, 2, 3, 4])
+    scoring = ScoringPass(
+        np.array([20, 30, 35]), [cand] * 3,
+        [np.array([0.9, 0.8, 0.2, 0.7, 0.95]), np.array([0.9, 0.8, 0.6, 0.1, 0.0]),
+         np.array([0.2, 0.1, 0.25, 0.05, 0.0])],
+        [np.array([10.0, 20.0, 30.0, 40.0, 50.0])] * 3, np.tile(np.eye(4), (n, 1, 1)),
+        np.zeros((n, 6, 6)), np.zeros((n, 6, 6)), {})
+    by_overlap = Ranking([np.array([4, 0, 1, 3, 2]), np.array([0, 1, 2, 3, 4]),
+                          np.array([2, 0, 1, 3, 4])], np.zeros(3), [cand] * 3)
+    selector = SelectorConfig(min_overlap=0.3)
+    # 20: 4 (best) rejected, 0 accepted. 30: 2 would be, but it is third with verify_top 2.
+    # 35: no candidate reaches min_overlap, so none is tried.
+    verify, timings = _ScriptedVerifier({(20, 0), (20, 1), (30, 2), (35, 2)}), []
+    published = published_ranking(by_overlap, scoring, selector, 2, verify, stamps, timings)
+    assert [list(r) for r in published.ranked] == [[0], [], []]
+    np.testing.assert_array_equal(published.scores, [0.9, np.nan, np.nan])
+    assert [c[:2] for c in verify.calls] == [(20, 4), (20, 0), (30, 0), (30, 1)]
+    assert verify.calls[1][2] == 10.0 and len(timings) == 3
+    assert all(e is cand for e in published.eligible)  # scored against every candidate
+    # Only the ranking's first top_k are tried, in overlap order: a shortlist of 1, 3, 2.
+    shortlist = Ranking([np.array([1, 3, 2, 4, 0])], np.zeros(1), [cand])
+    verify = _ScriptedVerifier({(20, 0), (20, 3)})
+    one = ScoringPass(scoring.queries[:1], scoring.candidates[:1], scoring.overlaps[:1],
+                      scoring.yaws_deg[:1], scoring.poses, scoring.covariances,
+                      scoring.pose_covariances_ros, {})
+    narrow = selector.model_copy(update={'top_k': 3})
+    published = published_ranking(shortlist, one, narrow, 5, verify, stamps, [])
+    assert [c[:2] for c in verify.calls] == [(20, 1), (20, 3)]
+    assert list(published.ranked[0]) == [3] and published.scores[0] == 0.7
+
+
 def test_icp_experiment_measures_each_seed_on_the_true_loops_only():
     poses = _out_and_back()
     scoring = _scoring(poses, [20, 45, 50, 55], 10, lambda gt: gt)
@@ -451,6 +486,13 @@ def check_structure(metrics, methods=METHODS):
             assert recall[0] == m['recall_at_1']
             assert np.all(np.diff(recall) >= 0), f'{name}: recall@N must not decrease'
         assert m['n_predicted'] <= m['n_queries'] == metrics['sequence']['queries']
+    top_k = metrics['config']['detector']['selector']['top_k']
+    for base in ('ours_no_prior', 'ours_two_stage'):
+        published = metrics['methods'].get(f'{base}_icp')
+        if published and published['n_with_loop']:
+            # one published loop (or none) a query, from the base ranking's first top_k
+            assert set(published['recall_at_n']) == {published['recall_at_1']}
+            assert published['recall_at_1'] <= metrics['methods'][base]['recall_at_n'][top_k - 1]
     for stage, t in metrics['runtime_ms'].items():
         assert 0 <= t['median'] <= t['p95'] <= t['max'], stage
     stages = {'embed', 'heads_no_prior', 'heads_per_candidate'}
@@ -562,7 +604,8 @@ def test_real_kitti_sample_with_kiss_icp(kitti_dir, loop_kitti, tmp_path):
                      '--max-icp', 2, '--quiet']) == 0
     metrics = json.loads((out / 'metrics.json').read_text())
     check_structure(metrics, ('ours_no_prior', 'ours_prior', 'ours_descriptor', 'ours_two_stage',
-                              'scan_context', 'histogram'))
+                              'ours_no_prior_icp', 'ours_two_stage_icp', 'scan_context',
+                              'histogram'))
     assert metrics['sequence']['queries'] == 6
     assert metrics['methods']['ours_no_prior']['n_with_loop'] == 6
     assert metrics['ate_m']['odometry'] < 0.5  # KISS-ICP tracks the real drive
@@ -619,7 +662,8 @@ def test_simulated_spec_and_errors(tmp_path, loop_kitti, capsys):
     assert metrics['sequence']['scans'] == 14 and metrics['sequence']['queries'] == 2
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary['methods']) == {'ours_no_prior', 'ours_prior', 'ours_descriptor',
-                                       'ours_two_stage', 'histogram'}
+                                       'ours_two_stage', 'ours_no_prior_icp',
+                                       'ours_two_stage_icp', 'histogram'}
     assert evaluate(['sim:x', '--out', out]) == 2
     assert evaluate(['sim:0:5', '--out', out, '--weights', weights, '--baselines',
                      'sift']) == 2

@@ -3,14 +3,17 @@ What the node would do with the pass's scores: its verified loops, and the pose 
 
 ``node_loops`` gates each query's candidates with the prior, then runs the detector's own
 decision (``core.detection.loops.verify_ranked``: rank, yaw-seeded ICP until accepted);
-``optimise`` feeds the odometry and those loops, in stream order, to a PoseGraph.
+``published_ranking`` runs the same decision on a ranking without a prior (what the node
+publishes with ``gate: none``); ``optimise`` feeds the odometry and the loops, in stream
+order, to a PoseGraph.
 """
 
 import numpy as np
 from overlapnet_ros.core.detection.loops import verify_ranked
-from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
+from overlapnet_ros.core.detection.selector import (CandidateSelector, rank_candidates,
+                                                    SelectorConfig)
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
-from overlapnet_ros.eval.ranking import gated_positions
+from overlapnet_ros.eval.ranking import gated_positions, Ranking
 from overlapnet_ros.eval.scoring import ScoringPass
 from tqdm import tqdm
 
@@ -39,6 +42,40 @@ def node_loops(scoring: ScoringPass, selector: SelectorConfig, verify_top: int, 
         if found.loop is not None:
             loops.append((q, found.match_index, found.loop))
     return loops
+
+
+def published_ranking(ranking: Ranking, scoring: ScoringPass, selector: SelectorConfig,
+                      verify_top: int, verify, stamps, timings: list) -> Ranking:
+    """
+    The loop the node publishes from a ranking without a prior: one per query, or none.
+
+    The ranking's first ``selector.top_k`` candidates (a ranking by the heads' overlap:
+    ``ours_no_prior``, or ``ours_two_stage`` within its descriptor top k), those with at
+    least ``min_overlap`` tried in overlap order with ``verify(query, candidate, yaw_deg)``
+    until one is accepted, at most ``verify_top`` (``verify_ranked``, the node's decision).
+    The accepted candidate is the query's only ranked entry and its overlap the score; a
+    query with none ranks nothing (NaN score, a miss). So recall@N is, for every N, the
+    share of the queries with a true loop whose published loop is true. timings gets each
+    query's ICP time (ms).
+    """
+    stamps, out = np.asarray(stamps), Ranking([], np.full(len(scoring.queries), np.nan), [])
+    for k, q in enumerate(scoring.queries):
+        cand = scoring.candidates[k]
+        position = {int(j): i for i, j in enumerate(cand)}
+        top = np.array([position[int(j)] for j in ranking.ranked[k][:selector.top_k]],
+                       dtype=np.int64)
+        overlaps = scoring.overlaps[k][top]
+        found = verify_ranked(
+            rank_candidates(overlaps, None, 'best_overlap', selector.top_k,
+                            selector.min_overlap),
+            cand[top], stamps[cand[top]], overlaps, scoring.yaws_deg[k][top],
+            float(stamps[q]), lambda j, yaw, q=int(q): verify(q, j, yaw), verify_top)
+        timings.append(1e3 * sum(v.time_s for _, v in found.verifications))
+        out.eligible.append(cand)
+        out.ranked.append(cand[:0] if found.loop is None else np.array([found.match_index]))
+        if found.loop is not None:
+            out.scores[k] = found.loop.overlap
+    return out
 
 
 def optimise(scoring: ScoringPass, loops: list, stamps, config: PoseGraphConfig) -> PoseGraph:

@@ -12,7 +12,10 @@ older than ``exclude_recent``), so that the same head evaluations serve both:
   CovNearestOfTop10 (``selector.rank_candidates``) among the gated candidates;
 - with a descriptor head, (c) ``ours_descriptor``: the global descriptor alone (cosine), and
   (d) ``ours_two_stage``: the descriptor's top ``descriptor_top_k`` ranked by overlap, as
-  the detector searches without a prior.
+  the detector searches without a prior;
+- ``ours_no_prior_icp`` and ``ours_two_stage_icp``: the loop the node publishes from (a)
+  and (d), the detector's yaw-seeded ICP on the best ``verify_top`` until one is accepted
+  (``eval.loops.published_ranking``).
 
 The baselines (Scan Context, M2DP, range histogram) describe the same scans in the same pass
 and rank the same candidates; other models (``compare``, e.g. geometry only vs all cues)
@@ -34,7 +37,7 @@ from overlapnet_ros.eval.compare import compared_rankings, overlap_error, score_
 from overlapnet_ros.eval.config import EvaluationConfig
 from overlapnet_ros.eval.drift import drift_odometry
 from overlapnet_ros.eval.icp import icp_experiment, Verifications
-from overlapnet_ros.eval.loops import node_loops, optimise
+from overlapnet_ros.eval.loops import node_loops, optimise, published_ranking
 from overlapnet_ros.eval.metrics import icp_summary, RECALL_N, runtime_summary, yaw_summary
 from overlapnet_ros.eval.ranking import (add_prior, gated_positions, prior_selector,
                                          rank_baseline, rank_ours, rank_two_stage)
@@ -74,6 +77,7 @@ class EvaluationPipeline:
         """Score, rank, look up ground truth, verify; return (and write) the metrics."""
         self._score()
         self._rank_and_ground_truth()
+        self._publish()
         self._accuracy()
         self._verify_and_optimise()
         metrics = self._metrics()
@@ -123,6 +127,20 @@ class EvaluationPipeline:
         self.truth = compute_truth(self.sequence, self.gt_poses, pairs, config)
         self.clock['ground_truth_s'] = time.perf_counter() - tick
 
+    def _publish(self):
+        """Add the loops the node publishes without a prior: ICP on (a) and (d)'s best."""
+        tick = time.perf_counter()
+        self.verify = Verifications(self.detector, self.sequence)
+        for name, stage in (('ours_no_prior', 'icp_no_prior'),
+                            ('ours_two_stage', 'icp_two_stage')):
+            if name in self.rankings:
+                self.scoring.timings_ms[stage] = []
+                self.rankings[f'{name}_icp'] = published_ranking(
+                    self.rankings[name], self.scoring, self.used.selector,
+                    self.used.verify_top, self.verify, self.stamps,
+                    self.scoring.timings_ms[stage])
+        self.clock['published_icp_s'] = time.perf_counter() - tick
+
     def _accuracy(self):
         """Per-method PR / recall numbers and the yaw errors of the true loops."""
         n_values = list(RECALL_N) + [self.n_1pct]
@@ -145,8 +163,7 @@ class EvaluationPipeline:
 
     def _verify_and_optimise(self):
         """Run the ICP seed experiment, find the node's loops, optimise the pose graph."""
-        config, tick = self.config, time.perf_counter()
-        verify = Verifications(self.detector, self.sequence)
+        config, tick, verify = self.config, time.perf_counter(), self.verify
         self.icp = icp_experiment(self.scoring, self.rankings['ours_prior'], self.truth,
                                   self.gt_poses, verify, config, config.progress)
         self.loops = node_loops(self.scoring, self.selector, self.used.verify_top, verify,

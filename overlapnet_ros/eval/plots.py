@@ -15,6 +15,8 @@ import numpy as np
 
 LABELS = {'ours_no_prior': 'Ours (no prior)', 'ours_prior': 'Ours, CovNearestOfTop10',
           'ours_descriptor': 'Ours, descriptor alone', 'ours_two_stage': 'Ours, two-stage',
+          'ours_no_prior_icp': 'Ours (no prior) + ICP',
+          'ours_two_stage_icp': 'Ours, two-stage + ICP',
           'scan_context': 'Scan Context', 'm2dp': 'M2DP', 'histogram': 'Histogram'}
 
 
