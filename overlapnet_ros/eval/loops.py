@@ -47,7 +47,7 @@ def node_loops(scoring: ScoringPass, selector: SelectorConfig, verify_top: int, 
 def published_ranking(ranking: Ranking, scoring: ScoringPass, selector: SelectorConfig,
                       verify_top: int, verify, stamps, timings: list) -> Ranking:
     """
-    The loop the node publishes from a ranking without a prior: one per query, or none.
+    Return the loops the node publishes from a ranking without a prior: one a query, or none.
 
     The ranking's first ``selector.top_k`` candidates (a ranking by the heads' overlap:
     ``ours_no_prior``, or ``ours_two_stage`` within its descriptor top k), those with at
