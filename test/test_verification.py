@@ -41,7 +41,8 @@ def test_yaw_seeded_icp_recovers_turned_scans_where_identity_fails(kitti, verifi
     candidate = kitti[0]
     truth = relative_pose(kitti.poses[0], pose_query)  # query in the candidate's frame
     predicted = float(relative_yaw_deg(pose_query, kitti.poses[0]))  # network convention
-    identity = verifier.verify(query, candidate, 0.0)
+    seed_only = Verifier(verifier.config.model_copy(update={'retry_yaw_offsets_deg': ()}))
+    identity = seed_only.verify(query, candidate, 0.0)
     t_err, r_err = _errors(truth, identity.pose)
     print(f'yaw {yaw}: identity seed  -> {t_err:.2f} m, {r_err:.1f} deg, '
           f'fitness {identity.fitness:.2f}, {identity.reason}')
@@ -55,6 +56,32 @@ def test_yaw_seeded_icp_recovers_turned_scans_where_identity_fails(kitti, verifi
         assert result.accepted, result.reason
         assert t_err < 0.3 and r_err < 2.0
         assert result.fitness > 0.6 and result.rmse < verifier.config.max_rmse_m
+
+
+def test_a_yaw_off_by_180_degrees_is_retried_from_the_reverse(kitti, verifier):
+    """The correlation head's reverse confusion: seeded 180 deg off, the retry registers it."""
+    query, pose_query = _rotated_query(kitti, 60)
+    candidate = kitti[0]
+    truth = relative_pose(kitti.poses[0], pose_query)
+    reverse = float(relative_yaw_deg(pose_query, kitti.poses[0])) + 180.0
+    seed_only = Verifier(verifier.config.model_copy(update={'retry_yaw_offsets_deg': ()}))
+    once = seed_only.verify(query, candidate, reverse)
+    assert not once.accepted and once.yaw_offset_deg == 0.0
+    fresh = Verifier(verifier.config)
+    retried = fresh.verify(query, candidate, reverse)
+    t_err, r_err = _errors(truth, retried.pose)
+    print(f'seeded 180 deg off: {once.reason} (fitness {once.fitness:.2f}, '
+          f'{1e3 * once.time_s:.0f} ms), retried: {t_err:.3f} m, {r_err:.2f} deg, '
+          f'fitness {retried.fitness:.2f}, {1e3 * retried.time_s:.0f} ms')
+    assert retried.accepted and retried.yaw_offset_deg == 180.0
+    assert t_err < 0.3 and r_err < 2.0
+    assert (fresh.stats.verified, fresh.stats.accepted, fresh.stats.accepted_on_retry) == (1, 1, 1)
+    # A wrong place stays rejected from every seed, and counts once.
+    mirrored = kitti[0].copy()
+    mirrored[:, 1] *= -1.0
+    wrong = fresh.verify(query, mirrored, reverse)
+    assert not wrong.accepted and wrong.yaw_offset_deg == 180.0  # the last seed tried
+    assert (fresh.stats.verified, fresh.stats.rejected_fitness) == (2, 1)
 
 
 def test_refine_polishes_a_close_guess_and_rejects_a_wrong_one(kitti, verifier):

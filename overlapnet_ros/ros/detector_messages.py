@@ -250,6 +250,7 @@ def node_values(node, refused) -> dict:
               d.counters['no_odometry'], 'candidates_gated': d.counters['gated'],
               'heads_evaluated': d.counters['evaluated'], 'icp_accepted': stats.accepted,
               'icp_rejected': stats.verified - stats.accepted,
+              'icp_accepted_on_retry': stats.accepted_on_retry,  # of icp_accepted
               'loops_published': node.counts['loops_published'],
               'loops_followed': d.counters['followed'] - d.counters['follow_failed'],
               'follow_failed': d.counters['follow_failed'],
