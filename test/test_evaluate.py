@@ -397,8 +397,11 @@ def test_icp_experiment_measures_each_seed_on_the_true_loops_only():
     rankings = rank_ours(scoring, SelectorConfig(), n_keep=3)
     truth = _truth(scoring, rankings, poses)
 
-    def verify(q, j, yaw_deg):
+    retries = []
+
+    def verify(q, j, yaw_deg, retry=True):
         # The yaw seed converges to the truth; the identity ends 2 m off in x.
+        retries.append(retry)
         pose = lie.inverse(poses[j]) @ poses[q]
         if yaw_deg == 0.0:
             pose[0, 3] += 2.0
@@ -412,6 +415,7 @@ def test_icp_experiment_measures_each_seed_on_the_true_loops_only():
     assert (rows[:, 2] > LOOP_OVERLAP).all()
     np.testing.assert_allclose(rows[:, 3], 2.0)
     np.testing.assert_allclose(rows[:, 4], 0.0, atol=1e-12)
+    assert retries == [False] * 4  # each seed alone: no reverse retry
 
 
 # --- Real runs -----------------------------------------------------------------------------

@@ -76,12 +76,15 @@ def test_a_yaw_off_by_180_degrees_is_retried_from_the_reverse(kitti, verifier):
     assert retried.accepted and retried.yaw_offset_deg == 180.0
     assert t_err < 0.3 and r_err < 2.0
     assert (fresh.stats.verified, fresh.stats.accepted, fresh.stats.accepted_on_retry) == (1, 1, 1)
+    # An initial guess (the same seed) is registered from that guess alone.
+    guessed = fresh.verify(query, candidate, initial_guess=yaw_pose(-reverse))
+    assert not guessed.accepted and guessed.yaw_offset_deg == 0.0
     # A wrong place stays rejected from every seed, and counts once.
     mirrored = kitti[0].copy()
     mirrored[:, 1] *= -1.0
     wrong = fresh.verify(query, mirrored, reverse)
     assert not wrong.accepted and wrong.yaw_offset_deg == 180.0  # the last seed tried
-    assert (fresh.stats.verified, fresh.stats.rejected_fitness) == (2, 1)
+    assert (fresh.stats.verified, fresh.stats.rejected_fitness) == (3, 2)
 
 
 def test_refine_polishes_a_close_guess_and_rejects_a_wrong_one(kitti, verifier):
