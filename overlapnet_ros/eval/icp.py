@@ -51,8 +51,9 @@ def icp_experiment(scoring: ScoringPass, prior: Ranking, truth: PairTruth, gt_po
     """
     Measure ICP's translation error from the identity vs the predicted yaw, on true loops.
 
-    Each from that seed alone (``retry=False``: no reverse retry). The pairs: each query's (b) choice when it is a true loop, at most ``max_icp`` of them
-    evenly spread. The error is |t_icp - t_gt| of the query in the candidate's frame (m).
+    Each from that seed alone (``retry=False``: no reverse retry). The pairs: each query's
+    (b) choice when it is a true loop, at most ``max_icp`` of them evenly spread. The error
+    is |t_icp - t_gt| of the query in the candidate's frame (m).
     Returns {'pairs': (M, 5) rows (query, candidate, GT overlap, identity error, yaw error)}.
     """
     picks = [(k, int(prior.ranked[k][0])) for k, q in enumerate(scoring.queries)
