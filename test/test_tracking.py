@@ -224,4 +224,12 @@ def test_with_the_odometry_behind_only_the_followed_loop_is_tried(kitti_run):
     assert all(found[q].followed and found[q].n_evaluated == 1 for q in rest)
     assert yielded[9].n_evaluated == 0 and yielded[9].n_gated == 0
     assert not yielded[9].verifications
-    assert all(found[q].match_index == full[q].match_index for q in rest)
+    # the same keyframes as with the full search, up to a near-tie: the scans of the way
+    # back lie between two of the way out (3 is 0.71 m from 2 and 0.73 m from 4), and which
+    # one the followed prediction lands nearer to depends on ICP's last digits (the full
+    # run follows from scan 9's loop, this one from 8's)
+    kitti = kitti_run[0]
+    for q in rest:
+        a, b = ORDER[found[q].match_index], ORDER[full[q].match_index]
+        d = [np.linalg.norm(kitti.poses[m][:3, 3] - kitti.poses[q][:3, 3]) for m in (a, b)]
+        assert a == b or abs(d[0] - d[1]) < 0.1, (q, a, b, d)
