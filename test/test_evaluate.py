@@ -322,17 +322,20 @@ class _ScriptedVerifier:
                             np.eye(6) * 1e-2, 'scripted')
 
 
-def test_node_loops_verify_the_ranked_gated_candidates_until_one_is_accepted():
-    n = 40
-    poses = np.tile(np.eye(4), (n, 1, 1))
-    stamps = 0.5 * np.arange(n)
-    cand = np.array([0, 1, 2, 3, 4])
-    scoring = ScoringPass(
+def _three_queries(third_overlaps, **kwargs):
+    """Return queries 20, 30, 35 of a 40-scan drive over candidates 0-4, and its stamps."""
+    n, cand = 40, np.array([0, 1, 2, 3, 4])
+    return ScoringPass(
         np.array([20, 30, 35]), [cand] * 3,
         [np.array([0.9, 0.8, 0.2, 0.7, 0.95]), np.array([0.9, 0.8, 0.6, 0.1, 0.0]),
-         np.array([0.9, 0.8, 0.7, 0.6, 0.5])],
-        [np.array([10.0, 20.0, 30.0, 40.0, 50.0])] * 3, poses, np.zeros((n, 6, 6)),
-        np.zeros((n, 6, 6)), {},
+         np.array(third_overlaps)],
+        [np.array([10.0, 20.0, 30.0, 40.0, 50.0])] * 3, np.tile(np.eye(4), (n, 1, 1)),
+        np.zeros((n, 6, 6)), np.zeros((n, 6, 6)), {}, **kwargs), 0.5 * np.arange(n)
+
+
+def test_node_loops_verify_the_ranked_gated_candidates_until_one_is_accepted():
+    scoring, stamps = _three_queries(
+        [0.9, 0.8, 0.7, 0.6, 0.5],
         mahalanobis=[np.array([1.0, 1.0, 1.0, 1.0, 5.0]), np.ones(5), np.ones(5)])
     # 20: candidate 4 (best overlap) is outside the gate, 0 is rejected, 1 accepted.
     # 30: only 2 would be accepted, but it is third and verify_top is 2: no loop.
@@ -356,15 +359,8 @@ def test_node_loops_verify_the_ranked_gated_candidates_until_one_is_accepted():
 
 def test_the_published_loop_is_the_first_accepted_of_the_best_verify_top():
     """Without a prior the node publishes at most one loop: the ranking, then its ICP."""
-    n = 40
-    stamps = 0.5 * np.arange(n)
-    cand = np.array([0, 1, 2, 3, 4])
-    scoring = ScoringPass(
-        np.array([20, 30, 35]), [cand] * 3,
-        [np.array([0.9, 0.8, 0.2, 0.7, 0.95]), np.array([0.9, 0.8, 0.6, 0.1, 0.0]),
-         np.array([0.2, 0.1, 0.25, 0.05, 0.0])],
-        [np.array([10.0, 20.0, 30.0, 40.0, 50.0])] * 3, np.tile(np.eye(4), (n, 1, 1)),
-        np.zeros((n, 6, 6)), np.zeros((n, 6, 6)), {})
+    scoring, stamps = _three_queries([0.2, 0.1, 0.25, 0.05, 0.0])
+    cand = scoring.candidates[0]
     by_overlap = Ranking([np.array([4, 0, 1, 3, 2]), np.array([0, 1, 2, 3, 4]),
                           np.array([2, 0, 1, 3, 4])], np.zeros(3), [cand] * 3)
     selector = SelectorConfig(min_overlap=0.3)
