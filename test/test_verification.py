@@ -29,6 +29,18 @@ def _rotated_query(seq, yaw):
     return query, seq.poses[9] @ yaw_pose(-yaw)
 
 
+def _seed_only(verifier):
+    """Return the same verifier without the reverse retry: each seed alone."""
+    return Verifier(verifier.config.model_copy(update={'retry_yaw_offsets_deg': ()}))
+
+
+def _mirrored(kitti):
+    """Return scan 0 reflected: a street that is not this one (a reflection is not a motion)."""
+    mirrored = kitti[0].copy()
+    mirrored[:, 1] *= -1.0
+    return mirrored
+
+
 def _errors(truth, pose):
     err = lie.inverse(truth) @ pose
     return float(np.linalg.norm(err[:3, 3])), float(abs(yaw_deg(err)))
@@ -41,8 +53,7 @@ def test_yaw_seeded_icp_recovers_turned_scans_where_identity_fails(kitti, verifi
     candidate = kitti[0]
     truth = relative_pose(kitti.poses[0], pose_query)  # query in the candidate's frame
     predicted = float(relative_yaw_deg(pose_query, kitti.poses[0]))  # network convention
-    seed_only = Verifier(verifier.config.model_copy(update={'retry_yaw_offsets_deg': ()}))
-    identity = seed_only.verify(query, candidate, 0.0)
+    identity = _seed_only(verifier).verify(query, candidate, 0.0)
     t_err, r_err = _errors(truth, identity.pose)
     print(f'yaw {yaw}: identity seed  -> {t_err:.2f} m, {r_err:.1f} deg, '
           f'fitness {identity.fitness:.2f}, {identity.reason}')
@@ -64,8 +75,7 @@ def test_a_yaw_off_by_180_degrees_is_retried_from_the_reverse(kitti, verifier):
     candidate = kitti[0]
     truth = relative_pose(kitti.poses[0], pose_query)
     reverse = float(relative_yaw_deg(pose_query, kitti.poses[0])) + 180.0
-    seed_only = Verifier(verifier.config.model_copy(update={'retry_yaw_offsets_deg': ()}))
-    once = seed_only.verify(query, candidate, reverse)
+    once = _seed_only(verifier).verify(query, candidate, reverse)
     assert not once.accepted and once.yaw_offset_deg == 0.0
     fresh = Verifier(verifier.config)
     retried = fresh.verify(query, candidate, reverse)
@@ -80,9 +90,7 @@ def test_a_yaw_off_by_180_degrees_is_retried_from_the_reverse(kitti, verifier):
     guessed = fresh.verify(query, candidate, initial_guess=yaw_pose(-reverse))
     assert not guessed.accepted and guessed.yaw_offset_deg == 0.0
     # A wrong place stays rejected from every seed, and counts once.
-    mirrored = kitti[0].copy()
-    mirrored[:, 1] *= -1.0
-    wrong = fresh.verify(query, mirrored, reverse)
+    wrong = fresh.verify(query, _mirrored(kitti), reverse)
     assert not wrong.accepted and wrong.yaw_offset_deg == 180.0  # the last seed tried
     assert (fresh.stats.verified, fresh.stats.rejected_fitness) == (3, 2)
 
@@ -126,8 +134,7 @@ def test_covariance_is_ros_ordered_floored_and_fits_the_loop_record(kitti, verif
 
 def test_wrong_places_are_rejected_and_counted(kitti):
     verifier = Verifier()
-    mirrored = kitti[0].copy()
-    mirrored[:, 1] *= -1.0  # a street that is not this one (a reflection is not a motion)
+    mirrored = _mirrored(kitti)
     far = kitti[0].copy()
     far[:, 0] += 40.0  # the same street, 40 m away: beyond the translation search
     for candidate in (mirrored, far):
@@ -171,9 +178,7 @@ def _decision_pairs(kitti, kitti_dir):
         pairs.append((f'{s} 9-0', seq[2], seq[0],
                       float(relative_yaw_deg(seq.poses[2], seq.poses[0])),
                       relative_pose(seq.poses[0], seq.poses[2])))
-    mirrored = kitti[0].copy()
-    mirrored[:, 1] *= -1.0
-    pairs.append(('mirrored', kitti[9], mirrored, 0.0, None))
+    pairs.append(('mirrored', kitti[9], _mirrored(kitti), 0.0, None))
     for a, b in (('01', '02'), ('05', '06'), ('07', '08')):
         pairs.append((f'{a} vs {b}', other[a][0], other[b][0], 0.0, None))
     return pairs

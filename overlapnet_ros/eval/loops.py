@@ -10,8 +10,7 @@ order, to a PoseGraph.
 
 import numpy as np
 from overlapnet_ros.core.detection.loops import verify_ranked
-from overlapnet_ros.core.detection.selector import (CandidateSelector, rank_candidates,
-                                                    SelectorConfig)
+from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
 from overlapnet_ros.eval.ranking import gated_positions, Ranking
 from overlapnet_ros.eval.scoring import ScoringPass
@@ -58,18 +57,17 @@ def published_ranking(ranking: Ranking, scoring: ScoringPass, selector: Selector
     share of the queries with a true loop whose published loop is true. timings gets each
     query's ICP time (ms).
     """
-    stamps, out = np.asarray(stamps), Ranking([], np.full(len(scoring.queries), np.nan), [])
+    ranking_of, stamps = CandidateSelector(selector), np.asarray(stamps)
+    out = Ranking([], np.full(len(scoring.queries), np.nan), [])
     for k, q in enumerate(scoring.queries):
         cand = scoring.candidates[k]
-        position = {int(j): i for i, j in enumerate(cand)}
-        top = np.array([position[int(j)] for j in ranking.ranked[k][:selector.top_k]],
-                       dtype=np.int64)
+        # positions of the ranking's first top_k; the selector orders them by overlap
+        top = np.flatnonzero(np.isin(cand, ranking.ranked[k][:selector.top_k]))
         overlaps = scoring.overlaps[k][top]
         found = verify_ranked(
-            rank_candidates(overlaps, None, 'best_overlap', selector.top_k,
-                            selector.min_overlap),
-            cand[top], stamps[cand[top]], overlaps, scoring.yaws_deg[k][top],
-            float(stamps[q]), lambda j, yaw, q=int(q): verify(q, j, yaw), verify_top)
+            ranking_of.rank(overlaps), cand[top], stamps[cand[top]], overlaps,
+            scoring.yaws_deg[k][top], float(stamps[q]),
+            lambda j, yaw, q=int(q): verify(q, j, yaw), verify_top)
         timings.append(1e3 * sum(v.time_s for _, v in found.verifications))
         out.eligible.append(cand)
         out.ranked.append(cand[:0] if found.loop is None else np.array([found.match_index]))

@@ -198,7 +198,7 @@ class Verifier:
         if refine:
             moving = self._refine(candidate, query, lie.inverse(guess))
             return self._record(self._score(candidate, query, moving, start))
-        offsets = (0.0,) + (tuple(c.retry_yaw_offsets_deg) if initial_guess is None else ())
+        offsets = (0.0,) + (c.retry_yaw_offsets_deg if initial_guess is None else ())
         for offset in offsets:
             moving = lie.inverse(guess @ yaw_pose(-offset))
             if c.translation_search_m > 0:
