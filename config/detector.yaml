@@ -107,7 +107,7 @@ detector:
       query_voxel_m: 0.25
       translation_search_m: 10.0
       translation_step_m: 1.0
-      retry_yaw_offsets_deg: [180.0]     # a rejection is retried from the yaw + 180 deg
+      retry_yaw_offsets_deg: [180.0, 90.0, -90.0]  # a rejection is retried from these yaws
       stage_voxels_m: [1.0, 0.5]
       stage_max_correspondence_m: [3.0, 1.0]  # kiss_icp
       stage_kernels: [1.0, 0.3]          # kiss_icp; the last also weighs eq. 13

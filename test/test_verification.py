@@ -69,29 +69,31 @@ def test_yaw_seeded_icp_recovers_turned_scans_where_identity_fails(kitti, verifi
         assert result.fitness > 0.6 and result.rmse < verifier.config.max_rmse_m
 
 
-def test_a_yaw_off_by_180_degrees_is_retried_from_the_reverse(kitti, verifier):
-    """The correlation head's reverse confusion: seeded 180 deg off, the retry registers it."""
+@pytest.mark.parametrize('error, offset', [(180.0, 180.0), (-90.0, 90.0), (90.0, -90.0)])
+def test_a_yaw_off_by_a_reverse_or_a_crossing_is_retried(kitti, verifier, error, offset):
+    """The correlation head's reverse and crossing confusions: the retry's seed registers it."""
     query, pose_query = _rotated_query(kitti, 60)
     candidate = kitti[0]
     truth = relative_pose(kitti.poses[0], pose_query)
-    reverse = float(relative_yaw_deg(pose_query, kitti.poses[0])) + 180.0
-    once = _seed_only(verifier).verify(query, candidate, reverse)
+    seed = float(relative_yaw_deg(pose_query, kitti.poses[0])) + error
+    once = _seed_only(verifier).verify(query, candidate, seed)
     assert not once.accepted and once.yaw_offset_deg == 0.0
     fresh = Verifier(verifier.config)
-    retried = fresh.verify(query, candidate, reverse)
+    assert fresh.config.retry_yaw_offsets_deg == (180.0, 90.0, -90.0)  # the default
+    retried = fresh.verify(query, candidate, seed)
     t_err, r_err = _errors(truth, retried.pose)
-    print(f'seeded 180 deg off: {once.reason} (fitness {once.fitness:.2f}, '
+    print(f'seeded {error:+.0f} deg off: {once.reason} (fitness {once.fitness:.2f}, '
           f'{1e3 * once.time_s:.0f} ms), retried: {t_err:.3f} m, {r_err:.2f} deg, '
           f'fitness {retried.fitness:.2f}, {1e3 * retried.time_s:.0f} ms')
-    assert retried.accepted and retried.yaw_offset_deg == 180.0
+    assert retried.accepted and retried.yaw_offset_deg == offset
     assert t_err < 0.3 and r_err < 2.0
     assert (fresh.stats.verified, fresh.stats.accepted, fresh.stats.accepted_on_retry) == (1, 1, 1)
     # An initial guess (the same seed) is registered from that guess alone.
-    guessed = fresh.verify(query, candidate, initial_guess=yaw_pose(-reverse))
+    guessed = fresh.verify(query, candidate, initial_guess=yaw_pose(-seed))
     assert not guessed.accepted and guessed.yaw_offset_deg == 0.0
     # A wrong place stays rejected from every seed, and counts once.
-    wrong = fresh.verify(query, _mirrored(kitti), reverse)
-    assert not wrong.accepted and wrong.yaw_offset_deg == 180.0  # the last seed tried
+    wrong = fresh.verify(query, _mirrored(kitti), seed)
+    assert not wrong.accepted and wrong.yaw_offset_deg == -90.0  # the last seed tried
     assert (fresh.stats.verified, fresh.stats.rejected_fitness) == (3, 2)
 
 

@@ -9,9 +9,9 @@ stage voxel) gives the result the full scan gives. The stages (registration.py):
 translation search at the seeded yaw, then small_gicp's VGICP (default) or kiss-icp from
 coarse to fine voxels. The result is accepted when the inlier fraction (fitness) and the
 inlier RMSE pass; its covariance comes from the final correspondences (eq. 13,
-covariance.py). A rejected one is tried again from the predicted yaw + 180 degrees
-(``retry_yaw_offsets_deg``): the correlation head's yaw is sometimes that of the street seen
-in reverse.
+covariance.py). A rejected one is tried again from the predicted yaw + 180, + 90 and - 90
+degrees (``retry_yaw_offsets_deg``): the correlation head's yaw is sometimes that of the
+street seen in reverse, or across at a crossing.
 """
 
 from dataclasses import dataclass, field
@@ -58,10 +58,11 @@ class VerificationConfig(BaseModel):
         'seeded yaw before ICP; 0 disables it')
     translation_step_m: float = Field(1.0, gt=0, description='grid step and occupancy cell')
     retry_yaw_offsets_deg: tuple[float, ...] = Field(
-        (180.0,), description='a yaw-seeded registration the test rejects is run again from '
-        'the predicted yaw plus each offset, until one passes: the correlation head confuses '
-        'a street seen in reverse (held-out drives: 9 of the 16 true pairs rejected from the '
-        'predicted yaw pass from +180, none of 390 false ones); () disables it')
+        (180.0, 90.0, -90.0), description='a yaw-seeded registration the test rejects is run '
+        'again from the predicted yaw plus each offset, until one passes: the correlation head '
+        'confuses a street seen in reverse or across (validation drives: of 21 true pairs '
+        'rejected from the predicted yaw, 6 pass from +180 and 6 more from +-90; none of 407 '
+        'false ones from any seed); () disables it')
     stage_voxels_m: tuple[float, ...] = Field(
         (1.0, 0.5), description='kiss-icp map voxel per stage, coarse to fine')
     stage_max_correspondence_m: tuple[float, ...] = Field((3.0, 1.0))
