@@ -108,6 +108,7 @@ detector:
       translation_search_m: 10.0
       translation_step_m: 1.0
       retry_yaw_offsets_deg: [180.0, 90.0, -90.0]  # a rejection is retried from these yaws
+      retry_registrations: 1             # ... the best of them by the translation search
       stage_voxels_m: [1.0, 0.5]
       stage_max_correspondence_m: [3.0, 1.0]  # kiss_icp
       stage_kernels: [1.0, 0.3]          # kiss_icp; the last also weighs eq. 13

@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 from overlapnet_ros.core.detection.loop_record import LoopClosure
+from overlapnet_ros.core.detection.registration import QueryMap, translation_search
 from overlapnet_ros.core.detection.verification import (VerificationConfig, Verifier, verify,
                                                         yaw_pose)
 from overlapnet_ros.core.geometry import lie
@@ -79,7 +80,8 @@ def test_a_yaw_off_by_a_reverse_or_a_crossing_is_retried(kitti, verifier, error,
     once = _seed_only(verifier).verify(query, candidate, seed)
     assert not once.accepted and once.yaw_offset_deg == 0.0
     fresh = Verifier(verifier.config)
-    assert fresh.config.retry_yaw_offsets_deg == (180.0, 90.0, -90.0)  # the default
+    assert fresh.config.retry_yaw_offsets_deg == (180.0, 90.0, -90.0)  # the defaults
+    assert fresh.config.retry_registrations == 1  # the offset the translation search prefers
     retried = fresh.verify(query, candidate, seed)
     t_err, r_err = _errors(truth, retried.pose)
     print(f'seeded {error:+.0f} deg off: {once.reason} (fitness {once.fitness:.2f}, '
@@ -91,10 +93,28 @@ def test_a_yaw_off_by_a_reverse_or_a_crossing_is_retried(kitti, verifier, error,
     # An initial guess (the same seed) is registered from that guess alone.
     guessed = fresh.verify(query, candidate, initial_guess=yaw_pose(-seed))
     assert not guessed.accepted and guessed.yaw_offset_deg == 0.0
-    # A wrong place stays rejected from every seed, and counts once.
-    wrong = fresh.verify(query, _mirrored(kitti), seed)
-    assert not wrong.accepted and wrong.yaw_offset_deg == -90.0  # the last seed tried
-    assert (fresh.stats.verified, fresh.stats.rejected_fitness) == (3, 2)
+    # A wrong place stays rejected, from every offset too, and counts once.
+    every = Verifier(verifier.config.model_copy(update={'retry_registrations': 3}))
+    wrong = every.verify(query, _mirrored(kitti), seed)
+    assert not wrong.accepted and wrong.yaw_offset_deg in (180.0, 90.0, -90.0)
+    assert (every.stats.verified, every.stats.rejected_fitness) == (1, 1)
+
+
+def test_the_translation_search_agrees_best_at_the_true_yaw(kitti):
+    """The retry's order: the occupancy agreement of each yaw seed, highest at the truth."""
+    config = VerificationConfig()
+    query, pose_query = _rotated_query(kitti, 60)
+    true_yaw = float(relative_yaw_deg(pose_query, kitti.poses[0]))
+    target = QueryMap(query, config)
+    candidate = Verifier(config).prepare_scan(kitti[0]).astype(np.float64)
+    agreement = {}
+    for error in (0.0, 180.0, 90.0, -90.0):
+        moving = lie.inverse(yaw_pose(-(true_yaw + error)))
+        shifted, agreement[error] = translation_search(candidate, target, moving, config)
+        assert np.allclose(shifted[:3, :3], moving[:3, :3])  # a shift in x-y only
+        assert np.allclose(shifted[2, 3], moving[2, 3])
+    print('agreement by yaw error:', agreement)
+    assert agreement[0.0] > 1.3 * max(agreement[e] for e in (180.0, 90.0, -90.0))
 
 
 def test_refine_polishes_a_close_guess_and_rejects_a_wrong_one(kitti, verifier):

@@ -109,7 +109,9 @@ def run_sessions(args, weights: Path, out: Path, start: float) -> int:
         'detector_runs': [{k: run['diagnostics'].get(k) for k in (
             'scans_received', 'scans_tracked', 'scans_searched', 'scans_dropped_load',
             'scans_yielded_to_odometry', 'cache_entries', 'loops_published', 'loops_followed',
-            'heads_evaluated', 'loop_ms_p50', 'loop_ms_p95')} for run in result['runs']],
+            'heads_evaluated', 'icp_accepted', 'icp_accepted_on_retry', 'icp_rejected',
+            'search_ms_p50', 'search_ms_p95', 'loop_ms_p50', 'loop_ms_p95')}
+            for run in result['runs']],
         'exit_codes': result['exit_codes'], 'wall_s': round(time.perf_counter() - start, 1)}
     (out / 'loops.json').write_text(json.dumps(loops, indent=1))
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))

@@ -118,7 +118,11 @@ class QueryMap:
 
 
 def translation_search(source, target: QueryMap, guess, config):
-    """Shift ``guess`` by the x-y grid step whose source cells best agree with the target's."""
+    """
+    Shift ``guess`` by the x-y grid step whose source cells best agree with the target's.
+
+    Returns (the shifted (4, 4) guess, its agreement: the source points on occupied cells).
+    """
     from kiss_icp.voxelization import voxel_down_sample
     cell = config.translation_step_m
     occupied, origin, pad = target.occupancy()
@@ -138,7 +142,7 @@ def translation_search(source, target: QueryMap, guess, config):
     bx, by = np.unravel_index(int(score.argmax()), score.shape)
     best = guess.copy()
     best[:2, 3] += cell * np.array([offsets[bx], offsets[by]], dtype=np.float64)
-    return best
+    return best, int(score[bx, by])
 
 
 def kiss_icp_stages(registration, source, target: QueryMap, guess, config,

@@ -9,9 +9,11 @@ stage voxel) gives the result the full scan gives. The stages (registration.py):
 translation search at the seeded yaw, then small_gicp's VGICP (default) or kiss-icp from
 coarse to fine voxels. The result is accepted when the inlier fraction (fitness) and the
 inlier RMSE pass; its covariance comes from the final correspondences (eq. 13,
-covariance.py). A rejected one is tried again from the predicted yaw + 180, + 90 and - 90
-degrees (``retry_yaw_offsets_deg``): the correlation head's yaw is sometimes that of the
-street seen in reverse, or across at a crossing.
+covariance.py). A rejected one is tried again from the predicted yaw plus an offset
+(``retry_yaw_offsets_deg``: 180, 90, -90 degrees; the correlation head's yaw is sometimes that
+of the street seen in reverse, or across at a crossing), the offsets whose translation search
+agrees best with the query first, ``retry_registrations`` of them. Settings:
+verification_config.py.
 """
 
 from dataclasses import dataclass, field
@@ -23,75 +25,9 @@ from overlapnet_ros.core.detection.registration import (kiss_icp_stages, QueryMa
                                                         small_gicp_refine, small_gicp_stages,
                                                         translation_search, within_range)
 from overlapnet_ros.core.detection.remote import Remote
+from overlapnet_ros.core.detection.verification_config import VerificationConfig
 from overlapnet_ros.core.geometry import lie
-from overlapnet_ros.core.geometry.covariance import covariance_ros, Sigmas6
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-
-class VerificationConfig(BaseModel):
-    """ICP verification settings (metres, degrees)."""
-
-    model_config = ConfigDict(extra='forbid')
-
-    max_range_m: float = Field(100.0, gt=0, description='points farther are ignored')
-    backend: Literal['kiss_icp', 'small_gicp'] = Field(
-        'small_gicp', description='the registration of each stage: kiss_icp (point-to-point, '
-        'Geman-McClure kernel, voxel-hash map) or small_gicp (VGICP: Gaussian voxels of each '
-        "stage's size)")
-    worker_process: bool = Field(
-        False, description='run the ICP in a child process, off the GIL of intake and '
-        'odometry (the node does by default)')
-    process_niceness: int = Field(
-        5, ge=0, le=19, description="added to the child process's niceness: on a busy "
-        'machine the odometry and intake get the CPU first, the verification what is left')
-    candidate_voxel_m: float = Field(
-        0.75, gt=0, description='voxel of the stored candidate points (prepare_scan); up to '
-        '1.5 x the finest stage voxel the result is that of the full scan')
-    candidate_dtype: Literal['float16', 'float32'] = Field(
-        'float16', description='coordinates of the stored candidate points (float16: 8 mm '
-        'steps at 16-32 m, 3 cm at 64-100 m)')
-    query_voxel_m: float = Field(
-        0.25, gt=0, description='voxel of the live query scan, the map ICP aligns to and the '
-        'reference of the fitness')
-    translation_search_m: float = Field(
-        10.0, ge=0, description='half-width of the x-y translation grid searched at the '
-        'seeded yaw before ICP; 0 disables it')
-    translation_step_m: float = Field(1.0, gt=0, description='grid step and occupancy cell')
-    retry_yaw_offsets_deg: tuple[float, ...] = Field(
-        (180.0, 90.0, -90.0), description='a yaw-seeded registration the test rejects is run '
-        'again from the predicted yaw plus each offset, until one passes: the correlation head '
-        'confuses a street seen in reverse or across (validation drives: of 21 true pairs '
-        'rejected from the predicted yaw, 6 pass from +180 and 6 more from +-90; none of 407 '
-        'false ones from any seed); () disables it')
-    stage_voxels_m: tuple[float, ...] = Field(
-        (1.0, 0.5), description='kiss-icp map voxel per stage, coarse to fine')
-    stage_max_correspondence_m: tuple[float, ...] = Field((3.0, 1.0))
-    stage_kernels: tuple[float, ...] = Field(
-        (1.0, 0.3), description="Geman-McClure scale per stage (kiss-icp's 'kernel'; the "
-        'last one also weighs the eq. 13 covariance)')
-    max_iterations: int = Field(100, gt=0, description='per stage (kiss_icp)')
-    gicp_max_iterations: int = Field(
-        30, gt=0, description='per stage (small_gicp; it converges in 5-15 on true loops, '
-        'the cap bounds the time spent on a false candidate)')
-    convergence_criterion: float = Field(1e-4, gt=0)
-    max_threads: int = Field(0, ge=0, description='threads of the registration; 0: all cores')
-    inlier_distance_m: float = Field(0.5, gt=0, description='a query point within it is an inlier')
-    min_fitness: float = Field(0.5, ge=0, le=1, description='accept: inlier fraction at least')
-    max_rmse_m: float = Field(0.25, gt=0, description='accept: inlier RMSE at most')
-    min_sigmas: Sigmas6 = Field(
-        (0.05, 0.05, 0.05, 0.005, 0.005, 0.005),
-        description='floor added to the eq. 13 covariance, x y z roll pitch yaw (m, rad): '
-        'residual-based covariances ignore discretisation and scene change')
-
-    @model_validator(mode='after')
-    def _stages_agree(self):
-        n = len(self.stage_voxels_m)
-        if n == 0 or len(self.stage_max_correspondence_m) != n or len(self.stage_kernels) != n:
-            raise ValueError('stage_voxels_m, stage_max_correspondence_m and stage_kernels '
-                             'need the same non-zero length')
-        if min(self.stage_voxels_m + self.stage_max_correspondence_m + self.stage_kernels) <= 0:
-            raise ValueError('stage values must be positive')
-        return self
+from overlapnet_ros.core.geometry.covariance import covariance_ros
 
 
 @dataclass
@@ -185,7 +121,8 @@ class Verifier:
         None after the first call). refine: ``initial_guess`` is already close (a followed
         loop, ``tracking``): the finest stage alone, no translation search; the same test.
         A rejection from the predicted yaw (no ``initial_guess``) is retried from the yaw
-        plus each ``retry_yaw_offsets_deg`` until one passes; the last tried is returned.
+        plus the ``retry_registrations`` of the ``retry_yaw_offsets_deg`` whose translation
+        search agrees best with the query, until one passes; the last tried is returned.
         """
         start = time.perf_counter()
         c = self.config
@@ -199,16 +136,31 @@ class Verifier:
         if refine:
             moving = self._refine(candidate, query, lie.inverse(guess))
             return self._record(self._score(candidate, query, moving, start))
-        offsets = (0.0,) + (c.retry_yaw_offsets_deg if initial_guess is None else ())
-        for offset in offsets:
-            moving = lie.inverse(guess @ yaw_pose(-offset))
-            if c.translation_search_m > 0:
-                moving = translation_search(candidate, query, moving, c)
-            result = self._score(candidate, query, self._icp(candidate, query, moving), start)
-            result.yaw_offset_deg = offset
-            if result.accepted:
-                break
+        moving, _, _ = self._seed(candidate, query, guess, 0.0)
+        result = self._register(candidate, query, moving, 0.0, start)
+        if not result.accepted and initial_guess is None and c.retry_registrations:
+            # the retry's seeds, the best occupancy agreement first (stable: ties in order)
+            seeds = sorted((self._seed(candidate, query, guess, offset)
+                            for offset in c.retry_yaw_offsets_deg), key=lambda s: -s[2])
+            for moving, offset, _ in seeds[:c.retry_registrations]:
+                result = self._register(candidate, query, moving, offset, start)
+                if result.accepted:
+                    break
         return self._record(result)
+
+    def _seed(self, candidate, query, guess, offset):
+        """(moving, offset, agreement): ``guess`` turned by ``offset``, translation-searched."""
+        moving = lie.inverse(guess @ yaw_pose(-offset))
+        if self.config.translation_search_m <= 0:
+            return moving, offset, 0
+        moving, agreement = translation_search(candidate, query, moving, self.config)
+        return moving, offset, agreement
+
+    def _register(self, candidate, query, moving, offset, start) -> Verification:
+        """Run the stages from ``moving`` and test the result, from seed ``offset``."""
+        result = self._score(candidate, query, self._icp(candidate, query, moving), start)
+        result.yaw_offset_deg = offset
+        return result
 
     def _query_map(self, query_points, query_key) -> QueryMap:
         """Return the query's map: the kept one while ``query_key`` repeats, else a new one."""
