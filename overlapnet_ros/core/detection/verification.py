@@ -18,7 +18,6 @@ verification_config.py.
 
 from dataclasses import dataclass, field
 import time
-from typing import Literal
 
 import numpy as np
 from overlapnet_ros.core.detection.registration import (kiss_icp_stages, QueryMap,
@@ -149,7 +148,7 @@ class Verifier:
         return self._record(result)
 
     def _seed(self, candidate, query, guess, offset):
-        """(moving, offset, agreement): ``guess`` turned by ``offset``, translation-searched."""
+        """Return (moving, offset, agreement): ``guess`` turned by ``offset``, shifted."""
         moving = lie.inverse(guess @ yaw_pose(-offset))
         if self.config.translation_search_m <= 0:
             return moving, offset, 0

@@ -1,6 +1,4 @@
-"""
-The settings of a loop verification (verification.py): stages, retry seeds, acceptance test.
-"""
+"""The settings of a loop verification (verification.py): stages, retry, acceptance test."""
 
 from typing import Literal
 
@@ -45,7 +43,7 @@ class VerificationConfig(BaseModel):
         '407 false ones from any seed); () disables it')
     retry_registrations: int = Field(
         1, ge=0, description='how many of those offsets are registered, the best agreement '
-        "of their translation search first, until one passes (each costs one registration; "
+        'of their translation search first, until one passes (each costs one registration; '
         'all of them: len(retry_yaw_offsets_deg)); 0 disables the retry')
     stage_voxels_m: tuple[float, ...] = Field(
         (1.0, 0.5), description='kiss-icp map voxel per stage, coarse to fine')
