@@ -31,7 +31,7 @@ def _rotated_query(seq, yaw):
 
 
 def _seed_only(verifier):
-    """Return the same verifier without the reverse retry: each seed alone."""
+    """Return the same verifier without the yaw retry: each seed alone."""
     return Verifier(verifier.config.model_copy(update={'retry_yaw_offsets_deg': ()}))
 
 

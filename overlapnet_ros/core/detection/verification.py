@@ -135,25 +135,24 @@ class Verifier:
         if refine:
             moving = self._refine(candidate, query, lie.inverse(guess))
             return self._record(self._score(candidate, query, moving, start))
-        moving, _, _ = self._seed(candidate, query, guess, 0.0)
-        result = self._register(candidate, query, moving, 0.0, start)
+        result = self._register(candidate, query, self._seed(candidate, query, guess, 0.0)[0],
+                                0.0, start)
         if not result.accepted and initial_guess is None and c.retry_registrations:
             # the retry's seeds, the best occupancy agreement first (stable: ties in order)
-            seeds = sorted((self._seed(candidate, query, guess, offset)
+            seeds = sorted(((offset, *self._seed(candidate, query, guess, offset))
                             for offset in c.retry_yaw_offsets_deg), key=lambda s: -s[2])
-            for moving, offset, _ in seeds[:c.retry_registrations]:
+            for offset, moving, _ in seeds[:c.retry_registrations]:
                 result = self._register(candidate, query, moving, offset, start)
                 if result.accepted:
                     break
         return self._record(result)
 
     def _seed(self, candidate, query, guess, offset):
-        """Return (moving, offset, agreement): ``guess`` turned by ``offset``, shifted."""
+        """Return (moving, agreement): ``guess`` turned by ``offset``, translation-searched."""
         moving = lie.inverse(guess @ yaw_pose(-offset))
         if self.config.translation_search_m <= 0:
-            return moving, offset, 0
-        moving, agreement = translation_search(candidate, query, moving, self.config)
-        return moving, offset, agreement
+            return moving, 0
+        return translation_search(candidate, query, moving, self.config)
 
     def _register(self, candidate, query, moving, offset, start) -> Verification:
         """Run the stages from ``moving`` and test the result, from seed ``offset``."""
