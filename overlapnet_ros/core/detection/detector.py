@@ -165,8 +165,11 @@ class LoopDetector(DetectorPersistence):
             with self._lock:
                 self.cache.session += 1
             self.counters['odometry_resets'] += 1
+        # A keyframe's cloud is prepared outside the lock (~8 ms for 124k points), which the
+        # search's gate would wait on; only this thread appends, so the rule cannot change.
+        cloud = self.verifier.prepare_scan(scan.points) if self.cache.is_keyframe(pose) else None
         with self._lock:
-            self._remember(scan, pose, cov)
+            self._remember(scan, pose, cov, cloud)
         self.counters['tracked'] += 1
         # per-scan clouds and tensors of varying size leave freed heap pages behind:
         # after 700 scans of a drive, RSS 637 MB without, 476-509 MB with (README)
@@ -297,9 +300,8 @@ class LoopDetector(DetectorPersistence):
         """Run ``embed`` then ``search`` on one scan."""
         return self.search(self.embed(points, stamp, point_times))
 
-    def _remember(self, scan: EmbeddedScan, pose, cov):
-        # Only a keyframe's cloud is prepared; its bytes count against cache.max_bytes.
-        cloud = self.verifier.prepare_scan(scan.points) if self.cache.is_keyframe(pose) else None
+    def _remember(self, scan: EmbeddedScan, pose, cov, cloud):
+        # Only a keyframe has a prepared cloud; its bytes count against cache.max_bytes.
         row = self.cache.append(scan.stamp, scan.feature, pose, cov, scan_index=scan.index,
                                 extra_bytes=0 if cloud is None else cloud.nbytes,
                                 descriptor=scan.descriptor)
