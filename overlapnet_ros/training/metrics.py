@@ -21,17 +21,6 @@ def pair_curve(scores, labels) -> curve_metrics.PRCurve:
     return curve_metrics.pr_curve(scores, labels, int(labels.sum()))
 
 
-def precision_recall(scores, labels):
-    """
-    Precision and recall at every distinct score threshold, from the highest score down.
-
-    scores: (M,) float; labels: (M,) bool. Returns precision, recall, thresholds (each
-    (T,)), where entry t counts every pair with score >= thresholds[t] as a detected loop.
-    """
-    curve = pair_curve(scores, labels)
-    return curve.precision, np.nan_to_num(curve.recall), curve.thresholds
-
-
 def pr_auc(scores, labels) -> float:
     """Area under the pair-level PR curve (``eval.metrics.pr_auc``); NaN without positives."""
     return curve_metrics.pr_auc(pair_curve(scores, labels))

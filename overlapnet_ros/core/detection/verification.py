@@ -26,7 +26,7 @@ from overlapnet_ros.core.detection.registration import (kiss_icp_stages, QueryMa
 from overlapnet_ros.core.detection.remote import Remote
 from overlapnet_ros.core.detection.verification_config import VerificationConfig
 from overlapnet_ros.core.geometry import lie
-from overlapnet_ros.core.geometry.covariance import covariance_ros
+from overlapnet_ros.core.geometry.covariance import covariance_ros, floor_covariance
 
 
 @dataclass
@@ -200,7 +200,7 @@ class Verifier:
                                     kernel=c.stage_kernels[-1])
         # moving' = moving exp(xi) (body) is pose' = exp(-xi) pose (world): same covariance.
         cov = lie.world_to_ros(lie.ros_to_body(cov_moving, moving), pose)
-        cov = cov + np.diag(np.asarray(c.min_sigmas) ** 2)
+        cov = floor_covariance(cov, c.min_sigmas)
         reason = ('fitness' if fitness < c.min_fitness
                   else 'rmse' if rmse > c.max_rmse_m else 'accepted')
         return self._finish(reason == 'accepted', pose, fitness, rmse, cov, reason, start)
