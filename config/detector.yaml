@@ -50,6 +50,7 @@ detector:
     place_radius_m: 7.5                  # scans this far apart count as the same place
     max_candidates: 0                    # at most this many gated candidates; 0: all
     descriptor_top_k: 25                 # ... of those, the descriptor's top k to the heads
+    descriptor_weight: 0.5               # rank by overlap + this x descriptor cosine (0: overlap)
     mode: cov_nearest_of_top_k           # cov_nearest_of_top_k | best_overlap
     top_k: 10
     min_overlap: 0.3                     # predicted overlap a loop needs

@@ -181,6 +181,10 @@ def test_two_stage_ranking_takes_the_descriptor_top_k_by_overlap():
     assert rankings['ours_two_stage'].scores[0] == 0.8
     assert rankings['ours_descriptor'].scores[0] == pytest.approx(np.cos(0.1))
     assert len(times) == 1
+    # with a descriptor weight: overlap + 5 x cosine puts 2 (0.7 + 4.98) before 1 (0.8 + 4.78)
+    fused = rank_two_stage(scoring, k=3, n_keep=5, timings=[], descriptor_weight=5.0)
+    np.testing.assert_array_equal(fused['ours_two_stage'].ranked[0], [2, 1, 3, 0, 4])
+    assert fused['ours_two_stage'].scores[0] == 0.7  # the score stays the overlap
 
 
 def test_a_true_loop_outside_the_gate_is_a_miss_of_the_prior_method():
@@ -373,7 +377,7 @@ def test_the_published_loop_is_the_first_accepted_of_the_best_verify_top():
     assert [c[:2] for c in verify.calls] == [(20, 4), (20, 0), (30, 0), (30, 1)]
     assert verify.calls[1][2] == 10.0 and len(timings) == 3
     assert all(e is cand for e in published.eligible)  # scored against every candidate
-    # Only the ranking's first top_k are tried, in overlap order: a shortlist of 1, 3, 2.
+    # Only the ranking's first top_k are tried, in its order: a shortlist of 1, 3, 2.
     shortlist = Ranking([np.array([1, 3, 2, 4, 0])], np.zeros(1), [cand])
     verify = _ScriptedVerifier({(20, 0), (20, 3)})
     one = ScoringPass(scoring.queries[:1], scoring.candidates[:1], scoring.overlaps[:1],
@@ -383,6 +387,11 @@ def test_the_published_loop_is_the_first_accepted_of_the_best_verify_top():
     published = published_ranking(shortlist, one, narrow, 5, verify, stamps, [])
     assert [c[:2] for c in verify.calls] == [(20, 1), (20, 3)]
     assert list(published.ranked[0]) == [3] and published.scores[0] == 0.7
+    # ... the two-stage's order (the descriptor weighed in) too, not the overlap's: 3 first
+    verify = _ScriptedVerifier({(20, 1), (20, 3)})
+    fused = Ranking([np.array([3, 1, 2, 4, 0])], np.zeros(1), [cand])
+    published = published_ranking(fused, one, narrow, 5, verify, stamps, [])
+    assert [c[:2] for c in verify.calls] == [(20, 3)] and list(published.ranked[0]) == [3]
 
 
 def test_icp_experiment_measures_each_seed_on_the_true_loops_only():

@@ -249,6 +249,23 @@ def test_ranking_modes():
         rank_candidates(overlaps, distances, 'nearest')
 
 
+def test_ranking_adds_the_weighted_descriptor_similarity_to_the_overlap():
+    overlaps = np.array([0.60, 0.55, 0.25, 0.50])
+    similarity = np.array([0.1, 0.4, 0.9, 0.3])  # scores at weight 0.5: .65, .75, .70, .65
+    np.testing.assert_array_equal(
+        rank_candidates(overlaps, None, 'best_overlap', 10, 0.3, similarity, 0.5), [1, 0, 3])
+    # min_overlap is on the overlap: row 2 (score 0.70, overlap 0.25) is dropped
+    np.testing.assert_array_equal(  # weight 0 or no similarity: the overlap alone
+        rank_candidates(overlaps, None, 'best_overlap', 10, 0.3, similarity, 0.0), [0, 1, 3])
+    np.testing.assert_array_equal(
+        rank_candidates(overlaps, None, 'best_overlap', 10, 0.3), [0, 1, 3])
+    # top_k is taken on the score: with k 2 the nearest of rows 1 and 2 (2 then fails 0.3)
+    distances = np.array([0.1, 2.0, 1.0, 0.2])
+    np.testing.assert_array_equal(
+        rank_candidates(overlaps, distances, 'cov_nearest_of_top_k', 2, 0.3, similarity,
+                        0.5), [1])
+
+
 def test_selector_reads_a_feature_cache():
     poses, cums = _loop_trajectory()
     cache = FeatureCache((2, 3), FeatureCacheConfig(keyframe_distance_m=0.0,
@@ -300,6 +317,12 @@ def test_descriptor_shortlist_keeps_the_most_similar_and_survives_save_and_load(
     assert len(CandidateSelector(SelectorConfig(descriptor_top_k=0)).shortlist(
         cache, rows, query)) == len(rows)
     assert np.array_equal(selector.shortlist(cache, rows[:4], query), np.arange(4))
+    # the ranking's similarities: the kept rows' cosines; None where the ranking skips them
+    np.testing.assert_allclose(selector.similarity(cache, rows[kept], query),
+                               descriptors[rows[kept]] @ query, rtol=1e-5)
+    assert selector.similarity(cache, rows, None) is None
+    for off in ({'descriptor_top_k': 0}, {'descriptor_weight': 0.0}):
+        assert CandidateSelector(SelectorConfig(**off)).similarity(cache, rows, query) is None
     loaded = FeatureCache.load(cache.save(tmp_path / 'cache'))
     assert loaded.descriptor_dim == 8
     np.testing.assert_array_equal(loaded.descriptors, cache.descriptors)

@@ -38,13 +38,14 @@ def score_compared(pipeline) -> dict:
     return passes
 
 
-def compared_rankings(passes: dict, selector, n_keep: int, top_k: int) -> dict:
-    """Rankings of every compared pass, named ``<method>@<name>``."""
+def compared_rankings(passes: dict, selector, n_keep: int, used) -> dict:
+    """Rankings of every compared pass, named ``<method>@<name>`` (used: the node's selector)."""
     out = {}
     for name, scoring in passes.items():
         rankings = rank_ours(scoring, selector, n_keep)
         if scoring.model_descriptors is not None:
-            rankings.update(rank_two_stage(scoring, top_k, n_keep, []))
+            rankings.update(rank_two_stage(scoring, used.descriptor_top_k or 25, n_keep, [],
+                                           used.descriptor_weight))
         out.update({f'{method}@{name}': r for method, r in rankings.items()})
     return out
 

@@ -48,25 +48,27 @@ def published_ranking(ranking: Ranking, scoring: ScoringPass, selector: Selector
     """
     Return the loops the node publishes from a ranking without a prior: one a query, or none.
 
-    The ranking's first ``selector.top_k`` candidates (a ranking by the heads' overlap:
-    ``ours_no_prior``, or ``ours_two_stage`` within its descriptor top k), those with at
-    least ``min_overlap`` tried in overlap order with ``verify(query, candidate, yaw_deg)``
-    until one is accepted, at most ``verify_top`` (``verify_ranked``, the node's decision).
+    The ranking's first ``selector.top_k`` candidates (ordered as the node orders them: by the
+    heads' overlap for ``ours_no_prior``, by overlap + descriptor_weight x cosine within the
+    descriptor top k for ``ours_two_stage``), those with at least ``min_overlap`` tried in
+    the ranking's order with ``verify(query, candidate, yaw_deg)`` until one is accepted, at
+    most ``verify_top`` (``verify_ranked``, the node's decision).
     The accepted candidate is the query's only ranked entry and its overlap the score; a
     query with none ranks nothing (NaN score, a miss). So recall@N is, for every N, the
     share of the queries with a true loop whose published loop is true. timings gets each
     query's ICP time (ms).
     """
-    ranking_of, stamps = CandidateSelector(selector), np.asarray(stamps)
+    stamps = np.asarray(stamps)
     out = Ranking([], np.full(len(scoring.queries), np.nan), [])
     for k, q in enumerate(scoring.queries):
         cand = scoring.candidates[k]
-        # positions of the ranking's first top_k; the selector orders them by overlap
-        top = np.flatnonzero(np.isin(cand, ranking.ranked[k][:selector.top_k]))
+        # positions of the ranking's first top_k, in its order
+        position = {int(j): i for i, j in enumerate(cand)}
+        top = np.array([position[int(j)] for j in ranking.ranked[k][:selector.top_k]], int)
         overlaps = scoring.overlaps[k][top]
         found = verify_ranked(
-            ranking_of.rank(overlaps), cand[top], stamps[cand[top]], overlaps,
-            scoring.yaws_deg[k][top], float(stamps[q]),
+            np.flatnonzero(overlaps >= selector.min_overlap), cand[top], stamps[cand[top]],
+            overlaps, scoring.yaws_deg[k][top], float(stamps[q]),
             lambda j, yaw, q=int(q): verify(q, j, yaw), verify_top)
         timings.append(1e3 * sum(v.time_s for _, v in found.verifications))
         out.eligible.append(cand)

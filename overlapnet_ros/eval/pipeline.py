@@ -114,9 +114,9 @@ class EvaluationPipeline:
             scoring.timings_ms['descriptor_search'] = []
             self.rankings.update(rank_two_stage(
                 scoring, self.used.selector.descriptor_top_k or 25, n_keep,
-                scoring.timings_ms['descriptor_search']))
+                scoring.timings_ms['descriptor_search'], self.used.selector.descriptor_weight))
         self.rankings.update(compared_rankings(self.compared, self.selector, n_keep,
-                                               self.used.selector.descriptor_top_k or 25))
+                                               self.used.selector))
         for name, baseline in self.baselines.items():
             scoring.timings_ms[f'{name}_match'] = []
             self.rankings[name] = rank_baseline(baseline, scoring.descriptors[name], scoring,

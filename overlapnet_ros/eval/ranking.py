@@ -103,13 +103,15 @@ def rank_baseline(baseline, descriptors: np.ndarray, scoring: ScoringPass, n_kee
     return ranking
 
 
-def rank_two_stage(scoring: ScoringPass, k: int, n_keep: int, timings: list) -> dict:
+def rank_two_stage(scoring: ScoringPass, k: int, n_keep: int, timings: list,
+                   descriptor_weight: float = 0.0) -> dict:
     """
     Rank by the descriptor alone (cosine) and by the two-stage search, from the same pass.
 
-    Two-stage: the descriptor's top ``k`` candidates ranked by the heads' overlap (scored
-    in the pass), then the rest in descriptor order; its score is the top overlap. timings
-    gets the descriptor stage's time per query (one matrix product), ms.
+    Two-stage: the descriptor's top ``k`` candidates ranked as the node ranks them (the heads'
+    overlap, scored in the pass, plus ``descriptor_weight`` x the cosine), then the rest in
+    descriptor order; its score is the top one's overlap. timings gets the descriptor stage's
+    time per query (one matrix product), ms.
     """
     out = {name: Ranking([], np.full(len(scoring.queries), np.nan), [])
            for name in ('ours_descriptor', 'ours_two_stage')}
@@ -121,8 +123,8 @@ def rank_two_stage(scoring: ScoringPass, k: int, n_keep: int, timings: list) -> 
         by_descriptor = np.argsort(-similarity, kind='stable')
         timings.append(1e3 * (time.perf_counter() - tick))
         top = by_descriptor[:k]
-        order = np.concatenate([top[np.argsort(-overlap[top], kind='stable')],
-                                by_descriptor[k:]])
+        fused = overlap[top] + descriptor_weight * similarity[top]
+        order = np.concatenate([top[np.argsort(-fused, kind='stable')], by_descriptor[k:]])
         for name, ranked, score in (('ours_descriptor', by_descriptor, similarity),
                                     ('ours_two_stage', order, overlap)):
             r = out[name]

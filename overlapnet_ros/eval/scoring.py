@@ -86,7 +86,11 @@ class ScoringSelector:
         """Keep every row: the heads score them all (the two-stage ranking is the ranker's)."""
         return np.arange(len(rows))
 
-    def rank(self, overlaps, mahalanobis_distances=None) -> np.ndarray:
+    def similarity(self, cache, rows, descriptor) -> None:
+        """No descriptor term: the ranker weighs the pass's descriptors itself."""
+        return None
+
+    def rank(self, overlaps, mahalanobis_distances=None, similarity=None) -> np.ndarray:
         """Verify nothing during the pass."""
         return np.zeros(0, np.int64)
 

@@ -19,7 +19,8 @@ ALIASES = {'odometry_source': 'odometry.source', 'exclude_recent': 'selector.exc
            'place_radius_m': 'selector.place_radius_m', 'top_k': 'selector.top_k',
            'mode': 'selector.mode', 'min_overlap': 'selector.min_overlap',
            'gate': 'selector.gate', 'max_candidates': 'selector.max_candidates',
-           'descriptor_top_k': 'selector.descriptor_top_k'}
+           'descriptor_top_k': 'selector.descriptor_top_k',
+           'descriptor_weight': 'selector.descriptor_weight'}
 NOT_PARAMETERS = ('keep_scores',)  # evaluation only
 # Where the node's default differs from the core's: intake and search call torch from two
 # threads at once, and a shared multi-thread pool then stalls (measured on 2 busy cores:

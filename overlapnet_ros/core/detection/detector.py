@@ -243,6 +243,7 @@ class LoopDetector(DetectorPersistence):
             gate = self.selector.gate(self.cache, scan.index, tracked.pose, tracked.cov)
             kept = self.selector.shortlist(self.cache, gate.rows, scan.descriptor)
             rows, distances = gate.rows[kept], gate.mahalanobis[kept]
+            similarity = self.selector.similarity(self.cache, rows, scan.descriptor)
             # still encoded (uint8: a quarter of float32); decoded one batch at a time below
             batches = [self.cache.encoded(rows[i:i + c.head_batch])
                        for i in range(0, len(rows), c.head_batch)]
@@ -262,8 +263,8 @@ class LoopDetector(DetectorPersistence):
             result.candidate_indices, result.overlaps = indices, overlaps
             result.yaws_deg, result.mahalanobis = yaws, distances
         found = verify_ranked(
-            self.selector.rank(overlaps, distances), indices, stamps, overlaps, yaws,
-            scan.stamp,
+            self.selector.rank(overlaps, distances, similarity), indices, stamps, overlaps,
+            yaws, scan.stamp,
             lambda match, yaw: self.verifier.verify(scan.points, self._cloud(match), yaw,
                                                     query_key=(scan.index, scan.stamp)),
             c.verify_top)

@@ -3,7 +3,9 @@ Loop-candidate selection: recency window, Mahalanobis gate, ranking of predicted
 
 The gate is eq. 16 with a calibrated radius; with a descriptor head, the shortlist keeps
 the gated candidates whose global descriptors are most similar to the query's (the first
-stage of the two-stage search); the ranking 'best_overlap' or the paper's CovNearestOfTop10.
+stage of the two-stage search); the ranking 'best_overlap' or the paper's CovNearestOfTop10,
+on the predicted overlap plus ``descriptor_weight`` times that similarity (the heads and the
+descriptor err on different candidates; the weight was chosen on the validation drives).
 
 The gate tests the hypothesis "the query is at the candidate's place": with the odometry's
 relative pose ``T_ji = T_j^-1 T_i`` and its chain covariance (covariance.py), the distance
@@ -57,6 +59,10 @@ class SelectorConfig(BaseModel):
         25, ge=0, description='with a model that has a descriptor head: only the gated '
         'candidates with the most similar global descriptors (cosine) go to the heads; '
         '0: all of them (the paper)')
+    descriptor_weight: float = Field(
+        0.5, ge=0, description='with the shortlist: candidates are ranked by predicted '
+        'overlap + this x their descriptor cosine similarity (0: overlap alone, the paper); '
+        'min_overlap still applies to the overlap')
     mode: Literal['best_overlap', 'cov_nearest_of_top_k'] = 'cov_nearest_of_top_k'
     top_k: int = Field(10, gt=0)
     min_overlap: float = Field(0.3, ge=0, le=1, description='predicted overlap to accept')
@@ -142,18 +148,24 @@ def gate_distances(gate: str, query_pose, query_cov, poses, covs,
 
 def rank_candidates(overlaps, mahalanobis_distances=None,
                     mode: str = 'cov_nearest_of_top_k', top_k: int = 10,
-                    min_overlap: float = 0.3) -> np.ndarray:
+                    min_overlap: float = 0.3, similarity=None,
+                    descriptor_weight: float = 0.0) -> np.ndarray:
     """
     Order candidates for verification, best first: positions into the input arrays.
 
-    overlaps (K,): predicted overlaps; mahalanobis_distances (K,) or None (NaN: ungated).
-    The top_k overlaps are kept, then those below min_overlap dropped; 'best_overlap' orders
-    them by overlap, 'cov_nearest_of_top_k' by Mahalanobis distance (NaN last, ties and
-    NaNs by overlap). With min_overlap=0 the first entry is exactly the paper's
+    overlaps (K,): predicted overlaps; mahalanobis_distances (K,) or None (NaN: ungated);
+    similarity (K,): descriptor cosine similarities or None. The score is the overlap plus
+    ``descriptor_weight`` x the similarity (the overlap alone without one). The top_k scores
+    are kept, then those with an overlap below min_overlap dropped; 'best_overlap' orders
+    them by score, 'cov_nearest_of_top_k' by Mahalanobis distance (NaN last, ties and NaNs
+    by score). With min_overlap=0 and no similarity the first entry is exactly the paper's
     CovNearestOfTop10 choice, whose overlap an evaluator then thresholds.
     """
     overlaps = np.asarray(overlaps, dtype=np.float64)
-    top = np.argsort(-overlaps, kind='stable')[:top_k]
+    score = overlaps
+    if similarity is not None and descriptor_weight:
+        score = overlaps + descriptor_weight * np.asarray(similarity, dtype=np.float64)
+    top = np.argsort(-score, kind='stable')[:top_k]
     top = top[overlaps[top] >= min_overlap]
     if mode == 'best_overlap' or mahalanobis_distances is None:
         return top
@@ -201,8 +213,21 @@ class CandidateSelector:
                       else descriptors[rows] @ query)
         return np.sort(np.argpartition(-similarity, k - 1)[:k])
 
-    def rank(self, overlaps, mahalanobis_distances=None) -> np.ndarray:
+    def similarity(self, cache, rows: np.ndarray, descriptor):
+        """
+        Cosine similarities (K,) of the rows' descriptors to the query's, for the ranking.
+
+        None when the ranking does not use them: no descriptor, no shortlist
+        (``descriptor_top_k`` 0: the paper's search) or ``descriptor_weight`` 0.
+        """
+        c = self.config
+        if (descriptor is None or not cache.descriptor_dim or not c.descriptor_top_k
+                or not c.descriptor_weight):
+            return None
+        return cache.descriptors[rows] @ np.asarray(descriptor, np.float32)
+
+    def rank(self, overlaps, mahalanobis_distances=None, similarity=None) -> np.ndarray:
         """Order head outputs of the gated rows (see ``rank_candidates``)."""
         c = self.config
         return rank_candidates(overlaps, mahalanobis_distances, c.mode, c.top_k,
-                               c.min_overlap)
+                               c.min_overlap, similarity, c.descriptor_weight)
