@@ -161,7 +161,7 @@ def test_prior_ranking_gates_then_takes_the_nearest_of_the_top_k():
     assert rankings['ours_prior'].scores[0] == 0.8
 
 
-def test_two_stage_ranking_takes_the_descriptor_top_k_by_overlap():
+def test_two_stage_ranking_takes_the_descriptor_top_k_by_overlap_and_the_weight():
     from overlapnet_ros.eval.ranking import rank_two_stage
     poses = _out_and_back(n=20)
     scoring = _scoring(poses, [15], 10, lambda gt: gt)
@@ -185,6 +185,12 @@ def test_two_stage_ranking_takes_the_descriptor_top_k_by_overlap():
     fused = rank_two_stage(scoring, k=3, n_keep=5, timings=[], descriptor_weight=5.0)
     np.testing.assert_array_equal(fused['ours_two_stage'].ranked[0], [2, 1, 3, 0, 4])
     assert fused['ours_two_stage'].scores[0] == 0.7  # the score stays the overlap
+    # the prior method ranks the gated candidates as the node does: the weight counts too
+    scoring.mahalanobis = [np.zeros(5)]
+    by_overlap = SelectorConfig(mode='best_overlap', descriptor_weight=0.0)
+    assert list(rank_ours(scoring, by_overlap, 5)['ours_prior'].ranked[0]) == [4, 0, 1, 2, 3]
+    weighed = by_overlap.model_copy(update={'descriptor_weight': 5.0})
+    assert list(rank_ours(scoring, weighed, 5)['ours_prior'].ranked[0]) == [2, 1, 3, 0, 4]
 
 
 def test_a_true_loop_outside_the_gate_is_a_miss_of_the_prior_method():

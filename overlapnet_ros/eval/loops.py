@@ -12,7 +12,7 @@ import numpy as np
 from overlapnet_ros.core.detection.loops import verify_ranked
 from overlapnet_ros.core.detection.selector import CandidateSelector, SelectorConfig
 from overlapnet_ros.core.mapping.pose_graph import PoseGraph, PoseGraphConfig
-from overlapnet_ros.eval.ranking import gated_positions, Ranking
+from overlapnet_ros.eval.ranking import descriptor_similarity, gated_positions, Ranking
 from overlapnet_ros.eval.scoring import ScoringPass
 from tqdm import tqdm
 
@@ -22,7 +22,8 @@ def node_loops(scoring: ScoringPass, selector: SelectorConfig, verify_top: int, 
     """
     Find the loops the node would publish for the queries: gate, rank, yaw-seeded ICP.
 
-    Per query, the gated candidates ranked as the selector does (with its min_overlap), the
+    Per query, the gated candidates ranked as the selector does (with its min_overlap and,
+    with the pass's descriptors, its descriptor weight), the
     first ``verify_top`` verified with ``verify(query, candidate, yaw_deg)`` (e.g. an
     ``icp.Verifications``) until one is accepted. Returns [(query, candidate,
     LoopClosure)].
@@ -34,8 +35,10 @@ def node_loops(scoring: ScoringPass, selector: SelectorConfig, verify_top: int, 
         q = int(scoring.queries[k])
         gated = gated_positions(scoring, k, selector)
         overlaps, candidates = scoring.overlaps[k][gated], scoring.candidates[k][gated]
+        similarity = descriptor_similarity(scoring, k, selector)
         found = verify_ranked(
-            ranking.rank(overlaps, scoring.mahalanobis[k][gated]), candidates,
+            ranking.rank(overlaps, scoring.mahalanobis[k][gated],
+                         None if similarity is None else similarity[gated]), candidates,
             stamps[candidates], overlaps, scoring.yaws_deg[k][gated], float(stamps[q]),
             lambda j, yaw, q=q: verify(q, j, yaw), verify_top)
         if found.loop is not None:

@@ -57,13 +57,27 @@ def gated_positions(scoring: ScoringPass, k: int, selector: SelectorConfig) -> n
     return np.flatnonzero(scoring.mahalanobis[k] <= selector.gate_radius)
 
 
+def descriptor_similarity(scoring: ScoringPass, k: int, selector: SelectorConfig):
+    """
+    Query k's candidates' descriptor cosines (K_k,) for the node's ranking, or None.
+
+    None where the node ranks by overlap alone: no descriptor head, no shortlist
+    (``descriptor_top_k`` 0) or ``descriptor_weight`` 0 (``CandidateSelector.similarity``).
+    """
+    d = scoring.model_descriptors
+    if d is None or not selector.descriptor_top_k or not selector.descriptor_weight:
+        return None
+    return d[scoring.candidates[k]] @ d[scoring.queries[k]]
+
+
 def rank_ours(scoring: ScoringPass, selector: SelectorConfig, n_keep: int) -> dict:
     """
     Rankings of (a) no prior (overlap order) and (b) the gate + the configured ranking.
 
     (b) orders the gated candidates as the node does with min_overlap 0 (CovNearestOfTop10:
-    the top_k overlaps by Mahalanobis distance), then the other gated ones by overlap; the
-    candidates outside the gate are never ranked, but (b) is scored against all of them.
+    the top_k scores, overlap + ``descriptor_weight`` x cosine, by Mahalanobis distance),
+    then the other gated ones by overlap; the candidates outside the gate are never ranked,
+    but (b) is scored against all of them.
     """
     out = {name: Ranking([], np.full(len(scoring.queries), np.nan), []) for name in OURS}
     for k, (cand, overlap) in enumerate(zip(scoring.candidates, scoring.overlaps)):
@@ -75,8 +89,10 @@ def rank_ours(scoring: ScoringPass, selector: SelectorConfig, n_keep: int) -> di
             a.scores[k] = overlap[order[0]]
         dist = scoring.mahalanobis[k]
         gated = gated_positions(scoring, k, selector)
-        head = gated[rank_candidates(overlap[gated], dist[gated], selector.mode,
-                                     selector.top_k, min_overlap=0.0)]
+        similarity = descriptor_similarity(scoring, k, selector)
+        head = gated[rank_candidates(
+            overlap[gated], dist[gated], selector.mode, selector.top_k, 0.0,
+            None if similarity is None else similarity[gated], selector.descriptor_weight)]
         rest = gated[np.argsort(-overlap[gated], kind='stable')]
         order_b = np.concatenate([head, rest[~np.isin(rest, head)]])
         b = out['ours_prior']
