@@ -61,11 +61,11 @@ def descriptor_similarity(scoring: ScoringPass, k: int, selector: SelectorConfig
     """
     Query k's candidates' descriptor cosines (K_k,) for the node's ranking, or None.
 
-    None where the node ranks by overlap alone: no descriptor head, no shortlist
-    (``descriptor_top_k`` 0) or ``descriptor_weight`` 0 (``CandidateSelector.similarity``).
+    None where the node ranks by overlap alone: no descriptor head, or the selector does not
+    weigh descriptors (``SelectorConfig.weighs_descriptors``, as ``CandidateSelector.similarity``).
     """
     d = scoring.model_descriptors
-    if d is None or not selector.descriptor_top_k or not selector.descriptor_weight:
+    if d is None or not selector.weighs_descriptors:
         return None
     return d[scoring.candidates[k]] @ d[scoring.queries[k]]
 

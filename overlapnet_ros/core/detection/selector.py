@@ -68,6 +68,11 @@ class SelectorConfig(BaseModel):
     min_overlap: float = Field(0.3, ge=0, le=1, description='predicted overlap to accept')
 
     @property
+    def weighs_descriptors(self) -> bool:
+        """Whether the ranking adds the descriptor cosine (a shortlist and a weight above 0)."""
+        return bool(self.descriptor_top_k and self.descriptor_weight)
+
+    @property
     def gate_radius(self) -> float:
         """Mahalanobis radius of the gate: sqrt of the chi-square quantile (inf: no gate)."""
         if self.gate == 'none':
@@ -220,9 +225,7 @@ class CandidateSelector:
         None when the ranking does not use them: no descriptor, no shortlist
         (``descriptor_top_k`` 0: the paper's search) or ``descriptor_weight`` 0.
         """
-        c = self.config
-        if (descriptor is None or not cache.descriptor_dim or not c.descriptor_top_k
-                or not c.descriptor_weight):
+        if descriptor is None or not cache.descriptor_dim or not self.config.weighs_descriptors:
             return None
         return cache.descriptors[rows] @ np.asarray(descriptor, np.float32)
 
