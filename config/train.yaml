@@ -85,8 +85,8 @@ runtime:
   max_steps: null       # stop after this many steps in total
   max_minutes: null     # stop after this much wall time (leaves room for validation)
   best_metric: retrieval_auc  # best.pt by: retrieval_auc, retrieval_recall_at_1,
-                              # retrieval_two_stage_auc, auc, f1_max, overlap_mae or
-                              # yaw_error_mean_deg
+                              # retrieval_two_stage_auc, retrieval_detector_recall_at_1,
+                              # auc, f1_max, overlap_mae or yaw_error_mean_deg
   loop_threshold: 0.3   # a pair with more ground-truth overlap is a true loop
 
 init_weights: null      # start from this checkpoint (e.g. from `overlapnet convert-keras`)

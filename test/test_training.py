@@ -474,6 +474,31 @@ def test_retrieval_validation_scores_the_best_candidate_per_query(tmp_path, kitt
     shuffled = dict(truth, overlap=np.where(pairs[:, 1] == 0, 0.9, 0.0))
     worse = retrieval_metrics(model, drive, drive_poses, shuffled)
     assert worse['retrieval_recall_at_1'] < 0.5
+    assert 0.0 <= metrics['retrieval_detector_recall_at_1'] <= 1.0
+
+
+def test_retrieval_detector_recall_takes_the_nodes_first_candidate():
+    """Shortlist, overlap + weight x cosine, min_overlap: as the node's shipped selector."""
+    from overlapnet_ros.training.retrieval import _detector_first_is_loop, DETECTOR
+    assert (DETECTOR.descriptor_top_k, DETECTOR.descriptor_weight, DETECTOR.min_overlap) == (
+        25, 0.5, 0.3)
+    loop = np.array([False, True, True])
+    assert not _detector_first_is_loop(np.array([0.9, 0.2, 0.5]), None, loop)
+    assert _detector_first_is_loop(np.array([0.4, 0.9, 0.5]), None, loop)
+    # the best true candidate under min_overlap is not accepted
+    assert not _detector_first_is_loop(np.array([0.29, 0.25]), None, np.array([True, False]))
+    # the descriptor weight decides between close overlaps
+    overlap, loop = np.array([0.40, 0.45]), np.array([True, False])
+    assert _detector_first_is_loop(overlap, np.array([1.0, 0.0]), loop)
+    assert not _detector_first_is_loop(overlap, np.array([0.0, 0.0]), loop)
+    # a true loop outside the descriptor's top 25 never reaches the heads
+    overlap = np.full(30, 0.35)
+    overlap[29] = 0.95
+    similarity = np.linspace(1.0, 0.0, 30)
+    loop = np.zeros(30, bool)
+    loop[29] = True
+    assert not _detector_first_is_loop(overlap, similarity, loop)
+    assert _detector_first_is_loop(overlap, None, loop)
 
 
 def test_descriptor_loss_by_hand():

@@ -78,7 +78,8 @@ class RuntimeConfig(BaseModel):
     max_minutes: float | None = Field(None, gt=0, description='wall-clock training budget')
     best_metric: Literal['auc', 'f1_max', 'overlap_mae', 'yaw_error_mean_deg',
                          'retrieval_auc', 'retrieval_recall_at_1',
-                         'retrieval_two_stage_auc'] = 'retrieval_auc'
+                         'retrieval_two_stage_auc',
+                         'retrieval_detector_recall_at_1'] = 'retrieval_auc'
     loop_threshold: float = Field(0.3, ge=0, le=1, description='overlap of a true loop')
 
 

@@ -12,12 +12,18 @@ between ``radius_m`` and that, a pair over the loop threshold is rare and counts
 non-loop). ``retrieval_metrics`` then scores the model's best candidate per query: AUC,
 F1max and recall@1 as ``eval.metrics`` computes them, and the yaw error over true loops;
 with a descriptor head also the descriptor alone (cosine) and the two-stage search
-(descriptor top 25, then the overlap head).
+(descriptor top 25, then the overlap head). ``retrieval_detector_recall_at_1`` scores what
+the node would verify first without a prior, with the shipped ``SelectorConfig``: the
+candidate ``rank_candidates`` puts first (descriptor shortlist, overlap + weight x cosine,
+``min_overlap``), counted only if it is a true loop, over the queries with one. A model
+whose overlaps shift down loses here and not in the ranking metrics (a head tuned on mined
+negatives did: 0.905 to 0.75 here while its recall@1 rose, MODEL_CARD.md).
 """
 
 import math
 
 import numpy as np
+from overlapnet_ros.core.detection.selector import rank_candidates, SelectorConfig
 from overlapnet_ros.core.geometry.poses import relative_yaw_deg, wrap_deg
 from overlapnet_ros.core.images.ground_truth import GroundTruthConfig, sequence_pair_overlaps
 from overlapnet_ros.core.network.inference import FastOverlapNet
@@ -27,6 +33,7 @@ import torch
 
 EMBED_BATCH = 16
 TWO_STAGE_K = 25  # descriptor candidates the heads score in the two-stage method
+DETECTOR = SelectorConfig()  # the node's shipped ranking, for retrieval_detector_recall_at_1
 
 
 class RetrievalConfig(BaseModel):
@@ -97,6 +104,7 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
     scores = {m: np.full(len(queries), np.nan) for m in methods}
     first_hit = {m: np.full(len(queries), np.inf) for m in methods}
     has_loop = np.zeros(len(queries), bool)
+    accepted = np.zeros(len(queries), bool)
     yaw_errors = []
     for k, (q, candidates) in enumerate(zip(queries, databases)):
         overlap, yaw = fast.overlap_and_yaw(features[q], features[candidates])
@@ -104,6 +112,7 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
         loop = gt > config.loop_overlap
         has_loop[k] = bool(loop.any())
         ranked = {'heads': (np.argsort(-overlap, kind='stable'), overlap)}
+        similarity = None
         if descriptors is not None:
             similarity = (descriptors[candidates] @ descriptors[q]).numpy()
             by_descriptor = np.argsort(-similarity, kind='stable')
@@ -112,6 +121,7 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
             ranked['descriptor'] = (by_descriptor, similarity)
             ranked['two_stage'] = (np.concatenate([two_stage, by_descriptor[TWO_STAGE_K:]]),
                                    overlap)
+        accepted[k] = loop.any() and _detector_first_is_loop(overlap, similarity, loop)
         for method, (order, score) in ranked.items():
             scores[method][k] = score[order[0]]
             hits = np.flatnonzero(loop[order])
@@ -123,6 +133,8 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
     model.train(was_training)
     errors = np.concatenate(yaw_errors) if yaw_errors else np.zeros(0)
     out = {'retrieval_queries_with_loop': int(has_loop.sum()),
+           'retrieval_detector_recall_at_1': (float(accepted[has_loop].mean())
+                                              if has_loop.any() else None),
            'retrieval_yaw_error_mean_deg': float(errors.mean()) if len(errors) else None,
            'retrieval_yaw_error_median_deg': float(np.median(errors)) if len(errors) else None}
     for method in methods:
@@ -131,3 +143,15 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
         out |= {f'{prefix}_auc': result['auc'], f'{prefix}_f1max': result['f1max'],
                 f'{prefix}_recall_at_1': result['recall_at_n'][0]}
     return out
+
+
+def _detector_first_is_loop(overlap, similarity, loop) -> bool:
+    """Whether the node's first candidate (no prior, shipped SelectorConfig) is a true loop."""
+    rows = np.arange(len(overlap))
+    if similarity is not None and DETECTOR.descriptor_top_k:
+        rows = np.argsort(-similarity, kind='stable')[:DETECTOR.descriptor_top_k]
+    ranked = rank_candidates(overlap[rows], None, 'best_overlap', DETECTOR.top_k,
+                             DETECTOR.min_overlap,
+                             None if similarity is None else similarity[rows],
+                             DETECTOR.descriptor_weight)
+    return bool(len(ranked)) and bool(loop[rows[ranked[0]]])

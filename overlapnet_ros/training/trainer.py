@@ -35,7 +35,8 @@ from tqdm import tqdm
 
 HIGHER_IS_BETTER = {'auc': True, 'f1_max': True, 'overlap_mae': False,
                     'yaw_error_mean_deg': False, 'retrieval_auc': True,
-                    'retrieval_recall_at_1': True, 'retrieval_two_stage_auc': True}
+                    'retrieval_recall_at_1': True, 'retrieval_two_stage_auc': True,
+                    'retrieval_detector_recall_at_1': True}
 
 
 @dataclass
