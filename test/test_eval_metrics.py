@@ -2,7 +2,7 @@
 
 import numpy as np
 from overlapnet_ros.eval.metrics import (f1_max, first_hit_rank, pr_auc, pr_curve, recall_at_n,
-                                         summarise)
+                                         summarise, wilson_interval)
 import pytest
 
 
@@ -166,3 +166,15 @@ def test_yaw_summary_by_revisit_kind():
     assert kinds['crossing']['n'] == 2 and kinds['crossing']['within_5deg'] == 0.5
     assert kinds['reverse']['n'] == 2 and kinds['reverse']['median'] == 11.0
     assert 'by_heading' not in yaw_summary(overlap, error)
+
+
+def test_wilson_interval_of_a_recall():
+    """The 95 % Wilson interval, checked against its closed form."""
+    for hits, n in ((44, 47), (40, 49), (0, 5), (47, 47)):
+        p, z = hits / n, 1.959963984540054
+        centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+        half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+        assert wilson_interval(hits, n) == pytest.approx([centre - half, centre + half],
+                                                         abs=1e-9)
+    assert wilson_interval(44, 47) == pytest.approx([0.828, 0.978], abs=1e-3)
+    assert wilson_interval(0, 0) == [None, None]

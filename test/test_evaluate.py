@@ -499,6 +499,8 @@ def check_structure(metrics, methods=METHODS):
         assert len(recall) == 25
         if m['n_with_loop']:
             assert recall[0] == m['recall_at_1']
+            low, high = m['recall_at_1_ci95']
+            assert 0.0 <= low <= m['recall_at_1'] <= high <= 1.0, name
             assert np.all(np.diff(recall) >= 0), f'{name}: recall@N must not decrease'
         assert m['n_predicted'] <= m['n_queries'] == metrics['sequence']['queries']
     top_k = metrics['config']['detector']['selector']['top_k']

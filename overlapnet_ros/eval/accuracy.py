@@ -8,7 +8,7 @@ numbers themselves are defined in ``eval.metrics``.
 import numpy as np
 from overlapnet_ros.core.detection.selector import SelectorConfig
 from overlapnet_ros.core.geometry.poses import relative_yaw_deg, wrap_deg
-from overlapnet_ros.eval.metrics import first_hit_rank, summarise
+from overlapnet_ros.eval.metrics import first_hit_rank, summarise, wilson_interval
 from overlapnet_ros.eval.ranking import Ranking
 from overlapnet_ros.eval.scoring import ScoringPass
 from overlapnet_ros.eval.truth import PairTruth
@@ -35,6 +35,8 @@ def method_entry(m: dict, n_1pct: int) -> dict:
     """One method's metrics.json entry from ``method_metrics`` (recall@N with N = 1 % last)."""
     recall = m['recall_at_n']
     return {'auc': m['auc'], 'f1max': m['f1max'], 'recall_at_1': recall[0],
+            'recall_at_1_ci95': wilson_interval(round(recall[0] * m['n_with_loop']),
+                                                m['n_with_loop']),
             'recall_at_1pct': recall[-1], 'recall_at_n': recall[:-1],
             'f1max_threshold': m['f1max_threshold'], 'f1max_precision': m['f1max_precision'],
             'f1max_recall': m['f1max_recall'], 'n_queries': m['n_queries'],

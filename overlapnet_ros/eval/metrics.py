@@ -13,6 +13,7 @@ query's ranked candidates give ``first_hit``: the 1-based rank of its first true
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import binomtest
 
 RECALL_N = tuple(range(1, 26))  # the N of recall@N, as in the paper's recall figure
 
@@ -145,6 +146,19 @@ def summarise(scores, first_hit, has_loop, n_values) -> dict:
         'n_queries': int(len(scores)), 'n_predicted': int(np.isfinite(scores).sum()),
         'n_with_loop': int(has_loop.sum()), 'curve': curve,
     }
+
+
+def wilson_interval(hits: int, n: int) -> list:
+    """
+    Return the 95 % Wilson score interval [low, high] of hits out of n; [None, None] if n 0.
+
+    How far a recall over n queries can move by chance: over the 47 queries with a loop of
+    the 1,088-scan simulator drive, a recall@1 of 44 / 47 = 0.936 spans [0.83, 0.98].
+    """
+    if not n:
+        return [None, None]
+    interval = binomtest(int(hits), int(n)).proportion_ci(0.95, method='wilson')
+    return [float(interval.low), float(interval.high)]
 
 
 # revisit kinds by the true relative heading |yaw| (degrees): [low, high)

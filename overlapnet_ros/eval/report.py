@@ -47,11 +47,13 @@ def _number(value, digits: int = 3) -> str:
 
 def method_table(methods: dict) -> list[str]:
     """Markdown rows of the per-method table."""
-    rows = ['| method | AUC | F1max | recall@1 | recall@1% | queries with a loop |',
-            '| --- | --- | --- | --- | --- | --- |']
+    rows = ['| method | AUC | F1max | recall@1 (95 % interval) | recall@1% | queries with a '
+            'loop |', '| --- | --- | --- | --- | --- | --- |']
     for name, m in methods.items():
+        low, high = m.get('recall_at_1_ci95', (None, None))
+        interval = f' ({_number(low, 2)}–{_number(high, 2)})' if low is not None else ''
         rows.append(f"| {LABELS.get(name, name)} | {_number(m['auc'])} | "
-                    f"{_number(m['f1max'])} | {_number(m['recall_at_1'])} | "
+                    f"{_number(m['f1max'])} | {_number(m['recall_at_1'])}{interval} | "
                     f"{_number(m['recall_at_1pct'])} | {m['n_with_loop']} / "
                     f"{m['n_queries']} |")
     return rows
