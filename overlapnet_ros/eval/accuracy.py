@@ -35,7 +35,7 @@ def method_entry(m: dict, n_1pct: int) -> dict:
     """One method's metrics.json entry from ``method_metrics`` (recall@N with N = 1 % last)."""
     recall = m['recall_at_n']
     return {'auc': m['auc'], 'f1max': m['f1max'], 'recall_at_1': recall[0],
-            'recall_at_1_ci95': wilson_interval(round(recall[0] * m['n_with_loop']),
+            'recall_at_1_ci95': wilson_interval(int(np.sum(m['first_hit'][m['has_loop']] == 1)),
                                                 m['n_with_loop']),
             'recall_at_1pct': recall[-1], 'recall_at_n': recall[:-1],
             'f1max_threshold': m['f1max_threshold'], 'f1max_precision': m['f1max_precision'],

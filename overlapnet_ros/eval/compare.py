@@ -9,7 +9,7 @@ same ground truth; its yaw errors and overlap error are taken over the same pair
 """
 
 import numpy as np
-from overlapnet_ros.eval.ranking import add_prior, rank_ours, rank_two_stage
+from overlapnet_ros.eval.ranking import add_prior, rank_ours, rank_two_stage, two_stage_k
 from overlapnet_ros.eval.scoring import detector_for_evaluation, score_sequence, ScoringSelector
 
 
@@ -44,7 +44,7 @@ def compared_rankings(passes: dict, selector, n_keep: int, used) -> dict:
     for name, scoring in passes.items():
         rankings = rank_ours(scoring, selector, n_keep)
         if scoring.model_descriptors is not None:
-            rankings.update(rank_two_stage(scoring, used.descriptor_top_k or 25, n_keep, [],
+            rankings.update(rank_two_stage(scoring, two_stage_k(used), n_keep, [],
                                            used.descriptor_weight))
         out.update({f'{method}@{name}': r for method, r in rankings.items()})
     return out

@@ -40,7 +40,8 @@ from overlapnet_ros.eval.icp import icp_experiment, Verifications
 from overlapnet_ros.eval.loops import node_loops, optimise, published_ranking
 from overlapnet_ros.eval.metrics import icp_summary, RECALL_N, runtime_summary, yaw_summary
 from overlapnet_ros.eval.ranking import (add_prior, gated_positions, prior_selector,
-                                         rank_baseline, rank_ours, rank_two_stage)
+                                         rank_baseline, rank_ours, rank_two_stage,
+                                         two_stage_k)
 from overlapnet_ros.eval.scoring import detector_for_evaluation, query_indices, score_sequence
 from overlapnet_ros.eval.truth import compute_truth, ground_truth_pairs, overlap_map_query
 
@@ -113,7 +114,7 @@ class EvaluationPipeline:
         if scoring.model_descriptors is not None:  # a model with a descriptor head
             scoring.timings_ms['descriptor_search'] = []
             self.rankings.update(rank_two_stage(
-                scoring, self.used.selector.descriptor_top_k or 25, n_keep,
+                scoring, two_stage_k(self.used.selector), n_keep,
                 scoring.timings_ms['descriptor_search'], self.used.selector.descriptor_weight))
         self.rankings.update(compared_rankings(self.compared, self.selector, n_keep,
                                                self.used.selector))
@@ -217,7 +218,7 @@ class EvaluationPipeline:
         timings['heads_no_prior'] = timings.pop('heads')
         timings['heads_gated_estimate'] = [per_candidate * g for g in gated]
         if 'descriptor_search' in timings:  # the two-stage search scores only the top k
-            k = self.used.selector.descriptor_top_k or 25
+            k = two_stage_k(self.used.selector)
             timings['heads_two_stage_estimate'] = [
                 per_candidate * min(k, len(c)) for c in self.scoring.candidates]
         return timings

@@ -16,6 +16,9 @@ from overlapnet_ros.core.detection.selector import gate_distances, rank_candidat
 from overlapnet_ros.eval.scoring import ScoringPass
 
 OURS = ('ours_no_prior', 'ours_prior')
+# the two-stage k the evaluators report when the node itself heads every candidate
+# (descriptor_top_k 0, the paper's search)
+TWO_STAGE_K = 25
 
 
 @dataclass
@@ -55,6 +58,11 @@ def add_prior(scoring: ScoringPass, selector: SelectorConfig) -> None:
 def gated_positions(scoring: ScoringPass, k: int, selector: SelectorConfig) -> np.ndarray:
     """Positions into query k's candidates inside the prior gate (``add_prior`` first)."""
     return np.flatnonzero(scoring.mahalanobis[k] <= selector.gate_radius)
+
+
+def two_stage_k(selector: SelectorConfig) -> int:
+    """Return how many descriptor candidates the heads score in ``selector``'s two-stage."""
+    return selector.descriptor_top_k or TWO_STAGE_K
 
 
 def descriptor_similarity(scoring: ScoringPass, k: int, selector: SelectorConfig):

@@ -28,12 +28,13 @@ from overlapnet_ros.core.geometry.poses import relative_yaw_deg, wrap_deg
 from overlapnet_ros.core.images.ground_truth import GroundTruthConfig, sequence_pair_overlaps
 from overlapnet_ros.core.network.inference import FastOverlapNet
 from overlapnet_ros.eval.metrics import summarise
+from overlapnet_ros.eval.ranking import two_stage_k
 from pydantic import BaseModel, ConfigDict, Field
 import torch
 
 EMBED_BATCH = 16
-TWO_STAGE_K = 25  # descriptor candidates the heads score in the two-stage method
 DETECTOR = SelectorConfig()  # the node's shipped ranking, for retrieval_detector_recall_at_1
+TWO_STAGE_K = two_stage_k(DETECTOR)  # candidates the heads score in the two-stage method
 
 
 class RetrievalConfig(BaseModel):
@@ -148,8 +149,8 @@ def retrieval_metrics(model, inputs, poses, truth: dict) -> dict:
 def _detector_first_is_loop(overlap, similarity, loop) -> bool:
     """Whether the node's first candidate (no prior, shipped SelectorConfig) is a true loop."""
     rows = np.arange(len(overlap))
-    if similarity is not None and DETECTOR.descriptor_top_k:
-        rows = np.argsort(-similarity, kind='stable')[:DETECTOR.descriptor_top_k]
+    if similarity is not None:
+        rows = np.argsort(-similarity, kind='stable')[:TWO_STAGE_K]
     ranked = rank_candidates(overlap[rows], None, 'best_overlap', DETECTOR.top_k,
                              DETECTOR.min_overlap,
                              None if similarity is None else similarity[rows],
